@@ -1,0 +1,116 @@
+"""Shared pieces of the MJX safety tasks: task metadata and the MJX environment base class.
+
+Every task is an unbatched, pure Brax environment (`brax.envs.base.Env`): `reset(rng) -> State` and
+`step(state, action) -> State` can be jitted and vmapped, and Brax's training wrappers (VmapWrapper,
+EpisodeWrapper, AutoResetWrapper) apply unchanged. The per-step safety cost is `state.info["cost"]`
+(0.0 or 1.0), as DSRL's `info["cost"]`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, Mapping
+
+import jax
+import jax.numpy as jnp
+import mujoco
+from brax.envs.base import Env, State
+from mujoco import mjx
+
+
+@dataclasses.dataclass(frozen=True)
+class DsrlConstants:
+    """DSRL's per-task normalisation constants (`osrl-dsrl.md`): Rmax, Rmin, max episode cost, trajectories."""
+
+    rmax: float
+    rmin: float
+    max_cost: float
+    num_trajectories: int
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskSpec:
+    """Static metadata of one registered task.
+
+    Attributes:
+      name: canonical (paper) name, e.g. "AntVelocityV1".
+      env_group: the CoPDT *environment* (tasks sharing S, A, P), e.g. "AntVelocity".
+      observation_size / action_size: flat sizes.
+      episode_length: time limit in env steps.
+      safety_gym_id / dsrl_id: the ids our users know (dsrl_id is None where DSRL has no data).
+      dsrl: DSRL's normalisation constants, or None.
+      factory: callable(**options) -> Env.
+      options: default keyword options passed to `factory` (overridable in `envs.make`).
+    """
+
+    name: str
+    env_group: str
+    observation_size: int
+    action_size: int
+    episode_length: int
+    safety_gym_id: str
+    dsrl_id: str | None
+    dsrl: DsrlConstants | None
+    factory: Callable[..., Env]
+    options: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+
+    @property
+    def aliases(self) -> tuple[str, ...]:
+        return tuple(n for n in (self.name, self.safety_gym_id, self.dsrl_id) if n)
+
+
+class MjxEnv(Env):
+    """Base class of the MJX tasks: holds the (static) MuJoCo/MJX models and steps physics in `lax.scan`.
+
+    Subclasses build an `mujoco.MjModel` and call `super().__init__(mj_model, n_substeps)`, then implement
+    `reset` and `step`. The object holds static data only; all episode state lives in `State`.
+    """
+
+    def __init__(self, mj_model: mujoco.MjModel, n_substeps: int):
+        self.mj_model = mj_model
+        self.mjx_model = mjx.put_model(mj_model)
+        self.n_substeps = int(n_substeps)
+
+    @property
+    def dt(self) -> float:
+        """Duration of one env step in seconds (timestep x frame skip)."""
+        return float(self.mj_model.opt.timestep) * self.n_substeps
+
+    @property
+    def backend(self) -> str:
+        return "mjx"
+
+    @property
+    def action_size(self) -> int:
+        return int(self.mj_model.nu)
+
+    @property
+    def observation_size(self) -> int:
+        rng = jax.random.PRNGKey(0)
+        return int(jax.eval_shape(self.reset, rng).obs.shape[-1])
+
+    def make_data(self, qpos: jax.Array, qvel: jax.Array) -> mjx.Data:
+        """MJX data at (qpos, qvel), with derived quantities (positions, sensors) computed."""
+        data = mjx.make_data(self.mjx_model)
+        data = data.replace(qpos=qpos, qvel=qvel, ctrl=jnp.zeros(self.mj_model.nu))
+        return mjx.forward(self.mjx_model, data)
+
+    def physics_step(
+        self,
+        data: mjx.Data,
+        ctrl: jax.Array,
+        before_substep: Callable[[mjx.Data], mjx.Data] | None = None,
+    ) -> mjx.Data:
+        """Applies `ctrl` and advances `n_substeps` physics steps (optionally editing data before each)."""
+        data = data.replace(ctrl=ctrl)
+
+        def substep(d, unused_t):
+            if before_substep is not None:
+                d = before_substep(d)
+            return mjx.step(self.mjx_model, d), None
+
+        data, _ = jax.lax.scan(substep, data, None, length=self.n_substeps)
+        return data
+
+
+__all__ = ["DsrlConstants", "TaskSpec", "MjxEnv", "State", "Env"]
