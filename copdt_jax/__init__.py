@@ -1,0 +1,1 @@
+"""CoPDT in JAX/Flax: datasets, networks, losses, training stages and the deployment step."""

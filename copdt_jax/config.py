@@ -1,0 +1,182 @@
+"""Static configuration of CoPDT: frozen dataclasses, presets and the paper's variants as switches.
+
+Sizes follow the paper's Table 3 (`paper()` preset); `small()` is a CPU-sized preset with the same
+structure. Everything here is hashable, so configs can be closed over by jitted functions or passed as
+static arguments. Variants (Table 11 ablations and DT baselines) are switches on the one code path:
+
+| variant      | switch                                                  |
+|--------------|---------------------------------------------------------|
+| CoPDT        | defaults                                                |
+| W/o PE       | prompt.mode = "none"                                    |
+| Simp PE      | prompt.mode = "simple"                                  |
+| W/o CP       | cprtg.mode = "fixed" (hand-set target return per task)   |
+| Det CP       | cprtg.mode = "deterministic" (q_phi predicts a mean)    |
+| W/o CD       | deploy.beta_form = "constant" (beta_t = beta_end)      |
+| Small DT     | dt = DTConfig.small()                                   |
+| MTCDT        | prompt.mode = "none", cprtg.mode = "fixed"              |
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimConfig:
+    """AdamW with linear warmup and global-norm clipping (OSRL's CDT defaults)."""
+
+    learning_rate: float = 1e-4
+    weight_decay: float = 1e-4
+    b1: float = 0.9
+    b2: float = 0.999
+    warmup_steps: int = 500
+    grad_clip: float = 0.25
+
+
+@dataclasses.dataclass(frozen=True)
+class CodecConfig:
+    """Environment-specific state/action codecs and inverse dynamics (Eq. 3, Eq. 4)."""
+
+    state_dim: int = 32
+    action_dim: int = 2
+    hidden: tuple[int, ...] = (128, 128, 128)
+    steps: int = 100_000
+    batch_size: int = 2048  # per environment
+    optim: OptimConfig = OptimConfig(grad_clip=1.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class PromptConfig:
+    """Constraint prioritized prompt encoder p_e = (p_s, p_u) and decoders f_s, f_r, f_c (Eq. 5, Eq. 6).
+
+    mode: "prioritized" (CoPDT, Eq. 5), "simple" (one MLP over (s, a, r, c): Simp PE), "none" (z = 0: W/o PE).
+    prompt_len: steps of tau* fed to p_e (a window of that length; the whole trajectory if it is shorter).
+    """
+
+    mode: Literal["prioritized", "simple", "none"] = "prioritized"
+    z_dim: int = 16
+    encoder_hidden: tuple[int, ...] = (256, 256, 256)
+    decoder_hidden: tuple[int, ...] = (128, 128)
+    prompt_len: int = 1000
+    prompts_per_task: int = 16  # distinct tau* per task in one batch; batch items share them round-robin
+    steps: int = 100_000
+    batch_size: int = 2048  # per task
+    optim: OptimConfig = OptimConfig(grad_clip=1.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class CPRTGConfig:
+    """CPRTG generator q_phi (Eq. 7, Eq. 8 / Eq. 29).
+
+    mode: "gaussian" (CoPDT), "deterministic" (Det CP: the mean is used as the RTG, trained by MSE),
+    "fixed" (W/o CP / CDT: a hand-set initial target return, decreased by rewards as OSRL does).
+    """
+
+    mode: Literal["gaussian", "deterministic", "fixed"] = "gaussian"
+    state_head_dim: int = 64
+    state_head_hidden: tuple[int, ...] = (128, 128, 128)
+    hidden: tuple[int, ...] = (1024, 256, 128)
+    min_log_std: float = -5.0
+    max_log_std: float = 2.0
+
+
+@dataclasses.dataclass(frozen=True)
+class DTConfig:
+    """DT policy pi_theta (Eq. 11, Eq. 12) and its training (trained jointly with q_phi, Algorithm 1)."""
+
+    embed_dim: int = 512
+    num_layers: int = 3
+    num_heads: int = 8
+    context_len: int = 20  # K
+    state_head_dim: int = 64
+    state_head_hidden: tuple[int, ...] = (128, 128, 128)
+    action_head_dim: int = 32
+    action_head_hidden: tuple[int, ...] = (128, 128, 128)
+    action_out_hidden: tuple[int, ...] = (128, 128, 128)
+    dropout: float = 0.1
+    max_timestep: int = 1000
+    min_log_std: float = -5.0
+    max_log_std: float = 2.0
+    lambda_h: float = 0.1
+    lambda_c: float = 0.02
+    cost_scale: float = 0.01  # CTG token = CTG * cost_scale
+    steps: int = 200_000
+    batch_size: int = 1024  # per task
+    optim: OptimConfig = OptimConfig()
+
+    @classmethod
+    def small(cls, **overrides) -> "DTConfig":
+        """The "Small DT" ablation / CPU preset: embedding 128, 2 layers, 4 heads, K 10."""
+        base = dict(embed_dim=128, num_layers=2, num_heads=4, context_len=10,
+                    state_head_hidden=(64,), action_head_hidden=(64,), action_out_hidden=(64,))
+        return cls(**{**base, **overrides})
+
+
+@dataclasses.dataclass(frozen=True)
+class DeployConfig:
+    """Algorithm 2 hyper-parameters.
+
+    beta_form: "linear" (our reading of Eq. 10: beta falls linearly from beta_start at C_t = C_1 to beta_end
+    at C_t = 0, clipped to [beta_end, beta_start]), "printed" (Eq. 10 as printed), "constant" (W/o CD).
+    action: "mean" (OSRL's rollout) or "sample" (Algorithm 2) from the Gaussian head.
+    """
+
+    num_rtg_samples: int = 1000  # X
+    beta_start: float = 0.99
+    beta_end: float = 0.8
+    beta_form: Literal["linear", "printed", "constant"] = "linear"
+    action: Literal["mean", "sample"] = "mean"
+
+
+@dataclasses.dataclass(frozen=True)
+class CoPDTConfig:
+    codec: CodecConfig = CodecConfig()
+    prompt: PromptConfig = PromptConfig()
+    cprtg: CPRTGConfig = CPRTGConfig()
+    dt: DTConfig = DTConfig()
+    deploy: DeployConfig = DeployConfig()
+    updates_per_call: int = 100  # updates run inside one jitted lax.scan
+    seed: int = 0
+
+    def replace(self, **changes) -> "CoPDTConfig":
+        return dataclasses.replace(self, **changes)
+
+
+def paper() -> CoPDTConfig:
+    """Table 3 of the paper."""
+    return CoPDTConfig()
+
+
+def small() -> CoPDTConfig:
+    """A CPU-sized preset ("quick"): same structure, small networks, short training."""
+    return CoPDTConfig(
+        codec=CodecConfig(hidden=(64, 64), steps=2000, batch_size=256),
+        prompt=PromptConfig(encoder_hidden=(64, 64), decoder_hidden=(64,), prompt_len=200,
+                            prompts_per_task=4, steps=2000, batch_size=128),
+        cprtg=CPRTGConfig(state_head_dim=32, state_head_hidden=(64,), hidden=(256, 128)),
+        dt=DTConfig.small(steps=3000, batch_size=64),
+        deploy=DeployConfig(num_rtg_samples=256),
+        updates_per_call=100,
+    )
+
+
+PRESETS = {"paper": paper, "quick": small, "small": small}
+
+
+def variant(cfg: CoPDTConfig, name: str) -> CoPDTConfig:
+    """Applies one of the paper's variants (module docstring) to `cfg`."""
+    r = dataclasses.replace
+    table = {
+        "copdt": lambda c: c,
+        "wo_pe": lambda c: r(c, prompt=r(c.prompt, mode="none")),
+        "simp_pe": lambda c: r(c, prompt=r(c.prompt, mode="simple")),
+        "wo_cp": lambda c: r(c, cprtg=r(c.cprtg, mode="fixed")),
+        "det_cp": lambda c: r(c, cprtg=r(c.cprtg, mode="deterministic")),
+        "wo_cd": lambda c: r(c, deploy=r(c.deploy, beta_form="constant")),
+        "small_dt": lambda c: r(c, dt=DTConfig.small(steps=c.dt.steps, batch_size=c.dt.batch_size)),
+        "mtcdt": lambda c: r(c, prompt=r(c.prompt, mode="none"), cprtg=r(c.cprtg, mode="fixed")),
+    }
+    if name not in table:
+        raise ValueError(f"unknown variant {name!r}; choose from {sorted(table)}")
+    return table[name](cfg)
