@@ -180,3 +180,32 @@ def variant(cfg: CoPDTConfig, name: str) -> CoPDTConfig:
     if name not in table:
         raise ValueError(f"unknown variant {name!r}; choose from {sorted(table)}")
     return table[name](cfg)
+
+
+def to_dict(cfg: CoPDTConfig) -> dict:
+    """JSON-ready nested dict of a config (stored with every checkpoint)."""
+    return dataclasses.asdict(cfg)
+
+
+def _build(cls, values: dict):
+    if not isinstance(values, dict):
+        raise ValueError(f"expected a mapping for {cls.__name__}, got {type(values).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = set(values) - set(fields)
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} field(s) {sorted(unknown)}")
+    kwargs = {}
+    for name, value in values.items():
+        default = getattr(cls(), name)
+        if dataclasses.is_dataclass(default):
+            kwargs[name] = _build(type(default), value)
+        elif isinstance(default, tuple):
+            kwargs[name] = tuple(value)
+        else:
+            kwargs[name] = value
+    return cls(**kwargs)
+
+
+def from_dict(values: dict) -> CoPDTConfig:
+    """Inverse of `to_dict`; unknown keys raise a ValueError naming them."""
+    return _build(CoPDTConfig, values)
