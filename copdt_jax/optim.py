@@ -70,10 +70,10 @@ def make_update(loss_fn: LossFn, optimizer: optax.GradientTransformation):
         (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, frozen, batch, key)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
-        finite = jnp.isfinite(loss) & jnp.isfinite(optax.global_norm(grads))
+        finite = jnp.isfinite(loss) & jnp.isfinite(optax.tree.norm(grads))
         new_state = TrainState(params=params, opt_state=opt_state, step=state.step + 1)
         new_state = _tree_where(finite, new_state, state)  # skip a non-finite update entirely
-        metrics = {**metrics, "loss": loss, "grad_norm": optax.global_norm(grads),
+        metrics = {**metrics, "loss": loss, "grad_norm": optax.tree.norm(grads),
                    "nonfinite": (~finite).astype(jnp.float32)}
         return new_state, metrics
 
