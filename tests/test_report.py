@@ -1,0 +1,48 @@
+"""OSRL normalisation and the paper's aggregation against hand-computed values; report files."""
+
+import json
+
+import numpy as np
+import pytest
+
+from eval import report
+
+
+def test_normalisation_matches_osrl_formula():
+    np.testing.assert_allclose(report.normalized_reward([10.0, 30.0], rmin=10.0, rmax=50.0), [0.0, 0.5])
+    # eps = 1 only when the budget is 0.
+    np.testing.assert_allclose(report.normalized_cost([5.0, 0.0, 3.0], [10.0, 0.0, 0.0]), [0.5, 1.0, 4.0])
+
+
+def _rows():
+    rows = []
+    # task A: budgets 10 and 20; costs 5/15 at b=10 (mean 1.0), 10/10 at b=20 (0.5) -> task cost 0.75 (safe)
+    rows += report.episode_rows("A", [10, 10, 20, 20], [0, 1, 0, 1], [0, 0, 0, 0], [0, 10, 10, 10],
+                                [5, 15, 10, 10], [100] * 4, rmin=0, rmax=10, action_mode="mean", beta_end=0.8)
+    # task B: budget 10 only, cost 30 -> 3.0 (unsafe)
+    rows += report.episode_rows("B", [10], [0], [0], [4], [30], [50], rmin=0, rmax=8, action_mode="mean", beta_end=0.8)
+    return rows
+
+
+def test_summary_averages_budgets_then_counts_safe_tasks():
+    s = report.summarize(_rows())
+    a, b = s["per_task"]
+    assert a["task"] == "A" and a["normalized_cost"] == pytest.approx(0.75) and a["safe"]
+    # reward: b=10 -> mean(0, 1) = 0.5, b=20 -> 1.0; task mean 0.75
+    assert a["normalized_reward"] == pytest.approx(0.75)
+    assert b["normalized_cost"] == pytest.approx(3.0) and not b["safe"]
+    assert s["num_safe"] == 1 and s["num_tasks"] == 2
+    assert s["mean_normalized_reward"] == pytest.approx((0.75 + 0.5) / 2)
+
+
+def test_reports_written(tmp_path):
+    rows = _rows()
+    s = report.summarize(rows)
+    paths = report.write_reports(str(tmp_path), rows, s, meta={"x": 1})
+    assert json.loads(open(paths["json"]).read())["num_safe"] == 1
+    assert "**0.75**" in open(paths["table"]).read()
+    assert open(paths["csv"]).read().count("\n") == len(rows) + 1
+    assert open(paths["plot"], "rb").read(8) == b"\x89PNG\r\n\x1a\n"
+    report.plot_beta_sweep([dict(task="A", beta_end=b, normalized_reward=b, normalized_cost=b) for b in (0.5, 0.8)],
+                           str(tmp_path / "beta.png"))
+    assert (tmp_path / "beta.png").stat().st_size > 0
