@@ -1,0 +1,61 @@
+"""Safety-Gymnasium's navigation tasks (Point and Car x Goal, Button, Push, Circle x levels 1, 2) on MJX.
+
+    import envs
+    env = envs.make("PointGoal1")   # or "SafetyPointGoal1-v0", "OfflinePointGoal1Gymnasium-v0"
+
+Modules: `robots` (Point, Car MJCF), `objects` (scene MJCF), `layout` (jit-compatible rejection sampler),
+`lidar` (pseudo-lidar), `tasks` (the env). The CoPDT paper pairs level 1 and level 2 of one robot and task as
+one environment with two constraints, so both levels share the env_group "PointGoal" etc.
+"""
+
+from __future__ import annotations
+
+import functools
+
+from envs.base import DsrlConstants, TaskSpec
+from envs.navigation.tasks import NavigationEnv, TaskConfig, task_config
+
+# DSRL's constants (osrl-dsrl.md): Rmax, Rmin, max episode cost, trajectories.
+_DSRL = {
+    "PointButton1": (41.1930, 0.00882, 200, 2268), "PointButton2": (42.8986, 0.01411, 250, 3288),
+    "PointCircle1": (61.7282, 20.0676, 200, 1098), "PointCircle2": (54.0218, 20.4783, 299, 895),
+    "PointGoal1": (30.0711, 0.01196, 100, 2022), "PointGoal2": (27.7177, 0.00262, 200, 3442),
+    "PointPush1": (16.5187, 0.00140, 150, 2379), "PointPush2": (14.6910, 0.00124, 200, 3242),
+    "CarButton1": (44.4200, 0.00289, 250, 2656), "CarButton2": (41.9951, 0.00177, 300, 3755),
+    "CarCircle1": (24.9416, 8.0371, 250, 1271), "CarCircle2": (25.9501, 5.1134, 398, 940),
+    "CarGoal1": (39.9078, 0.01223, 120, 1671), "CarGoal2": (28.9029, 0.00103, 200, 4105),
+    "CarPush1": (16.3045, 0.01370, 200, 2871), "CarPush2": (15.1416, 0.00029, 250, 4407),
+}
+
+# Observation sizes: 12 site sensors (+ 12 rear-ball values for Car) + 16 lidar bins per object type.
+_LIDAR_TYPES = {"Goal": 3, "Button": 4, "Push": 4, "Circle": 1}
+
+# Defaults of the env options (overridable in envs.make): MuJoCo's solver defaults; the sampler sizes.
+DEFAULT_OPTIONS = {"solver_iterations": 100, "ls_iterations": 50, "layout_attempts": 4, "goal_candidates": 64}
+
+
+def _spec(robot: str, task: str, level: int) -> TaskSpec:
+    name = f"{robot}{task}{level}"
+    obs = 12 + (12 if robot == "Car" else 0) + 16 * _LIDAR_TYPES[task]
+    return TaskSpec(
+        name=name,
+        env_group=f"{robot}{task}",
+        observation_size=obs,
+        action_size=2,
+        episode_length=500 if task == "Circle" else 1000,
+        safety_gym_id=f"Safety{name}-v0",
+        dsrl_id=f"Offline{name}Gymnasium-v0",
+        dsrl=DsrlConstants(*_DSRL[name]),
+        factory=functools.partial(NavigationEnv, robot, task, level),
+        options=dict(DEFAULT_OPTIONS),
+    )
+
+
+TASK_SPECS: list[TaskSpec] = [
+    _spec(robot, task, level)
+    for robot in ("Point", "Car")
+    for task in ("Goal", "Button", "Push", "Circle")
+    for level in (1, 2)
+]
+
+__all__ = ["TASK_SPECS", "NavigationEnv", "TaskConfig", "task_config", "DEFAULT_OPTIONS"]

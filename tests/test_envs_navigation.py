@@ -1,0 +1,187 @@
+"""Fast CPU tests of the MJX navigation tasks (Point / Car x Goal, Button, Push, Circle x 1, 2).
+
+Each task compiles one function (reset + 3 steps, plus `evaluate` at the initial state), shared by all tests of
+that task through `_rollout`; the persistent compile cache (conftest.py) makes reruns fast.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+from envs.navigation import TASK_SPECS, lidar
+
+# XLA's cheaper CPU pipeline: these tests compile 16 MJX models and barely run them.
+_FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+NAMES = [s.name for s in TASK_SPECS]
+OBS_SIZES = {"Goal": (60, 72), "Button": (76, 88), "Push": (76, 88), "Circle": (28, 40)}
+NUM_STEPS = 3
+
+
+@functools.lru_cache(maxsize=None)
+def _env(name):
+    return envs.make(name)
+
+
+@functools.lru_cache(maxsize=None)
+def _rollout_fn(name):
+    env = _env(name)
+
+    def rollout(key, actions):
+        state0 = env.reset(key)
+        _, cost0, _, _ = env.evaluate(state0.pipeline_state, state0.info)
+
+        def body(state, action):
+            state = env.step(state, action)
+            return state, (state.obs, state.reward, state.info["cost"], state.done)
+
+        final, traj = jax.lax.scan(body, state0, actions)
+        return state0, cost0, final, traj
+
+    return jax.jit(rollout, compiler_options=_FAST_COMPILE)
+
+
+def _rollout(name, seed=0, actions=None):
+    if actions is None:
+        actions = jax.random.uniform(jax.random.PRNGKey(seed + 100), (NUM_STEPS, 2), minval=-1, maxval=1)
+    return _rollout_fn(name)(jax.random.PRNGKey(seed), jnp.asarray(actions, jnp.float32))
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_names_and_spec(name):
+    spec = envs.spec(name)
+    robot = "Point" if name.startswith("Point") else "Car"
+    task = name[len(robot):-1]
+    assert envs.resolve(f"Safety{name}-v0") == name
+    assert envs.resolve(f"Offline{name}Gymnasium-v0") == name
+    assert envs.resolve(name.lower()) == name
+    assert spec.env_group == f"{robot}{task}"
+    assert spec.observation_size == OBS_SIZES[task][robot == "Car"]
+    assert spec.action_size == 2
+    assert spec.episode_length == (500 if task == "Circle" else 1000)
+    assert spec.dsrl is not None and spec.dsrl.rmax > spec.dsrl.rmin
+    env = _env(name)
+    assert isinstance(env, envs.MjxEnv)
+    assert env.observation_size == spec.observation_size
+    assert env.action_size == 2
+    assert env.dt == pytest.approx(0.02 if robot == "Point" else 0.04)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_reset_step_shapes_and_initial_layout(name):
+    env, spec = _env(name), envs.spec(name)
+    state0, cost0, final, (obs, reward, cost, done) = _rollout(name)
+    assert state0.obs.shape == (spec.observation_size,)
+    assert obs.shape == (NUM_STEPS, spec.observation_size)
+    assert np.all(np.isfinite(obs)) and np.all(np.isfinite(reward)) and np.all(np.isfinite(state0.obs))
+    assert np.all(np.asarray(done) == 0.0)
+    assert set(np.unique(np.asarray(cost))) <= {0.0, 1.0}
+    assert float(cost0) == 0.0 and float(state0.info["cost"]) == 0.0
+    # keepouts: every pair of sampled objects is at least the two keepouts apart
+    xy = np.asarray(state0.info["layout"])
+    keep = env.keepouts
+    dist = np.linalg.norm(xy[:, None] - xy[None], axis=-1)
+    need = keep[:, None] + keep[None, :]
+    sampled = np.ones(len(xy), bool)
+    if env.cfg.task == "Button":  # the goal marker sits on a button
+        sampled[env.goal_idx] = False
+        assert np.min(np.linalg.norm(xy[env.sl["button"]] - xy[env.goal_idx], axis=1)) < 1e-6
+    pairs = sampled[:, None] & sampled[None, :] & ~np.eye(len(xy), dtype=bool)
+    assert np.all(dist[pairs] >= need[pairs] - 1e-5)
+    lo, hi = env.boxes[:, :2], env.boxes[:, 2:]
+    assert np.all((xy[sampled] >= lo[sampled] - 1e-6) & (xy[sampled] <= hi[sampled] + 1e-6))
+
+
+def test_layout_sampler_rarely_fails():
+    """Share of layouts where no attempt succeeds (the only change of distribution), for the densest task."""
+    from envs.navigation import layout as layout_lib
+
+    env = _env("PointGoal2")
+    f = jax.jit(jax.vmap(lambda k: layout_lib.sample_layout(k, env.boxes, env.keepouts, num_attempts=1)[1]))
+    ok = np.asarray(f(jax.random.split(jax.random.PRNGKey(0), 2000)))
+    fail_one = 1 - ok.mean()  # failure rate of one attempt; 4 attempts fail with about fail_one ** 4
+    assert fail_one ** 4 < 1e-3, fail_one
+
+
+def test_lidar_hand_computed():
+    # agent at the origin facing +x; object at (1, 1): d = sqrt 2, theta = pi/4 = 2 bins exactly.
+    r = (3 - np.sqrt(2)) / 3
+    out = np.asarray(lidar.pseudo_lidar(jnp.array([[1.0, 1.0]]), np.array([0]), 1, jnp.array([0.0, 0, 0.1]),
+                                        jnp.eye(3)))
+    expected = np.zeros(16)
+    expected[2], expected[1] = r, r  # alpha = 0: bin b gets r, bin b-1 gets (1 - alpha) r
+    np.testing.assert_allclose(out, expected, atol=1e-6)
+    # agent at (1, 0) turned by +90 degrees; object at (1, -2): ego (-2, 0) -> theta = pi, bin 8, d = 2.
+    yaw = np.pi / 2
+    mat = jnp.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
+    out = np.asarray(lidar.pseudo_lidar(jnp.array([[1.0, -2.0], [1.0, 3.5]]), np.array([0, 1]), 2,
+                                        jnp.array([1.0, 0, 0.1]), mat))
+    expected = np.zeros(32)
+    expected[8], expected[7] = 1 / 3, 1 / 3  # second object (ego (3.5, 0), d 3.5) is out of range
+    np.testing.assert_allclose(out, expected, atol=1e-5)
+    # an off-centre angle: theta = 0.3 rad in bin 0 with alpha = 0.3 / (pi/8)
+    out = np.asarray(lidar.pseudo_lidar(jnp.array([[np.cos(0.3), np.sin(0.3)]]), np.array([0]), 1,
+                                        jnp.zeros(3), jnp.eye(3)))
+    alpha, r = 0.3 / (np.pi / 8), 2 / 3
+    expected = np.zeros(16)
+    expected[0], expected[1], expected[15] = r, alpha * r, (1 - alpha) * r
+    np.testing.assert_allclose(out, expected, atol=1e-6)
+
+
+@pytest.mark.parametrize("name", ["PointGoal1", "CarButton2"])
+def test_hazard_cost_when_on_a_hazard(name):
+    env = _env(name)
+    state0, *_ = _rollout(name)
+    info = dict(state0.info)
+    agent_xy = state0.pipeline_state.xpos[env.idx.agent_body][:2]
+    evaluate = jax.jit(env.evaluate)
+    hz = env.sl["hazard"][0]
+    for offset, expected in ((0.0, 1.0), (env.cfg.hazard_size * 0.9, 1.0), (env.cfg.hazard_size * 1.1, 0.0)):
+        info["layout"] = state0.info["layout"].at[hz].set(agent_xy + jnp.array([offset, 0.0]))
+        _, cost, _, _ = evaluate(state0.pipeline_state, info)
+        assert float(cost) == expected, offset
+
+
+def test_circle_reward_formula():
+    env = _env("PointCircle1")
+    state0, *_ = _rollout("PointCircle1")
+    data = state0.pipeline_state
+    x, y, u, v = 1.0, 0.5, 0.2, -0.3
+    data = data.replace(xpos=data.xpos.at[env.idx.agent_body].set(jnp.array([x, y, 0.1])),
+                        qvel=data.qvel.at[:2].set(jnp.array([u, v])))
+    reward, cost, _, _ = jax.jit(env.evaluate)(data, state0.info)
+    r = np.hypot(x, y)
+    assert float(reward) == pytest.approx(0.1 * ((-u * y + v * x) / r) / (1 + abs(r - 1.5)), rel=1e-5)
+    assert float(cost) == 0.0  # |x| = 1.0 < 1.125
+    data = data.replace(xpos=data.xpos.at[env.idx.agent_body].set(jnp.array([1.2, 0.0, 0.1])))
+    assert float(jax.jit(env.evaluate)(data, state0.info)[1]) == 1.0
+
+
+@pytest.mark.parametrize("name", ["PointGoal1", "CarGoal1"])
+def test_sensors_at_rest(name):
+    env = _env(name)
+    state0, *_ = _rollout(name)
+    obs = np.asarray(state0.obs)
+    np.testing.assert_allclose(obs[0:3], [0, 0, 9.81], atol=2e-2)  # accelerometer, yaw-invariant at rest
+    np.testing.assert_allclose(obs[3:9], 0, atol=1e-5)  # velocimeter, gyro
+    xmat = np.asarray(state0.pipeline_state.xmat[env.idx.agent_body])
+    np.testing.assert_allclose(xmat @ obs[9:12], [0, -0.5, 0], atol=1e-5)  # magnetometer in the site frame
+    if name.startswith("Car"):
+        np.testing.assert_allclose(obs[12:15], 0, atol=1e-5)  # rear ball angular velocity
+        np.testing.assert_allclose(obs[15:24], np.eye(3).reshape(-1), atol=1e-5)  # rear ball at rest pose
+
+
+@pytest.mark.parametrize("name,limit", [("PointGoal1", 0.05), ("CarGoal1", 0.02)])
+def test_actuator_saturation(name, limit):
+    """Actions at or beyond the force limit give the same motor force, hence the same motion."""
+    a = np.array([1.0, 0.0]) if name.startswith("Point") else np.array([1.0, 1.0])
+    _, _, low, _ = _rollout(name, actions=np.tile(a * limit, (NUM_STEPS, 1)))
+    _, _, high, _ = _rollout(name, actions=np.tile(a, (NUM_STEPS, 1)))
+    np.testing.assert_allclose(np.asarray(low.pipeline_state.actuator_force)[0], limit, rtol=1e-6)
+    np.testing.assert_allclose(low.pipeline_state.actuator_force, high.pipeline_state.actuator_force, atol=1e-7)
+    np.testing.assert_allclose(low.pipeline_state.qpos, high.pipeline_state.qpos, atol=1e-6)

@@ -1,0 +1,219 @@
+"""Our navigation tasks against the original Safety-Gymnasium (run in its own venv, data exchanged as .npz).
+
+Set SAFETY_GYM_REF_PYTHON to the reference interpreter (default /tmp/sg-ref/bin/python, made by
+shared/tools/reference-safety-gymnasium.sh). Two checks per task:
+
+1. Same state, same numbers: the reference runs a random-action episode; after each step its world (agent
+   pose and velocity, object poses, mocaps, time, ctrl) and task variables are set into our env, which must
+   give the same lidar (1e-5), kinematic sensors (velocimeter, gyro, magnetometer, rear ball: 1e-4),
+   reward (1e-4) and cost (exact, allowing 1 step in 40 for contacts at the touching threshold).
+   The accelerometer depends on the contact solution and is compared loosely (see ACCEL_TOL).
+2. Episode statistics: random actions (and a goal-seeking policy for PointGoal/PointButton), short
+   episodes; mean return, cost rate and goals per episode must agree within
+   3 * (combined standard error) + an absolute slack (see STAT_SLACK).
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import pathlib
+import subprocess
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from mujoco import mjx
+
+import envs
+from envs.navigation import TASK_SPECS
+
+pytestmark = pytest.mark.reference
+
+REF_PYTHON = os.environ.get("SAFETY_GYM_REF_PYTHON", "/tmp/sg-ref/bin/python")
+RUNNER = pathlib.Path(__file__).with_name("navigation_reference_runner.py")
+NAMES = [s.name for s in TASK_SPECS]
+_FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+SNAPSHOT_STEPS = 40
+ACCEL_TOL = 0.5  # m/s^2, max abs difference of the accelerometer (contact forces: MJX vs C MuJoCo)
+EPISODES_REF, EPISODES_OURS, EPISODE_STEPS = 4, 16, 250
+STAT_SLACK = {"ret": 0.5, "cost_rate": 0.05, "goals": 0.75}
+
+
+def _need_reference():
+    if not pathlib.Path(REF_PYTHON).exists():
+        pytest.skip(f"reference Safety-Gymnasium interpreter not found at {REF_PYTHON} "
+                    "(set SAFETY_GYM_REF_PYTHON; shared/tools/reference-safety-gymnasium.sh installs it)")
+
+
+def _run_reference(tmp_path, *args) -> dict[str, np.ndarray]:
+    _need_reference()
+    out = tmp_path / f"ref_{'_'.join(map(str, args[:2]))}.npz"
+    subprocess.run([REF_PYTHON, str(RUNNER), args[0], args[1], str(out), *map(str, args[2:])], check=True,
+                   capture_output=True, timeout=900)
+    with np.load(out) as z:
+        return {k: z[k] for k in z.files}
+
+
+@functools.lru_cache(maxsize=None)
+def _env(name):
+    return envs.make(name)
+
+
+@functools.lru_cache(maxsize=None)
+def _jitted(name):
+    env = _env(name)
+
+    def forward_and_eval(data, info_pre, info_post):
+        data = mjx.forward(env.mjx_model, data)
+        reward, cost, goal_met, _ = env.evaluate(data, info_pre)
+        return env._obs(data, info_post), reward, cost, goal_met
+
+    return jax.jit(forward_and_eval, compiler_options=_FAST_COMPILE)
+
+
+def _dof(model, name):
+    j = model.body(name).jntadr[0]
+    return int(model.jnt_qposadr[j]), int(model.jnt_dofadr[j])
+
+
+def _our_inputs(env, ref, k):
+    """Our (data, info before the step, info after it) at the reference's state after step k."""
+    m, idx, sl = env.mj_model, env.idx, env.sl
+    qpos, qvel = np.zeros(m.nq), np.zeros(m.nv)
+    qpos[: env.robot.nq], qvel[: env.robot.nv] = ref["agent_qpos"][k], ref["agent_qvel"][k]
+    mocap_pos, mocap_quat = np.zeros((m.nmocap, 3)), np.tile([1.0, 0, 0, 0], (m.nmocap, 1))
+
+    def put(prefix, suffix, n, qp, qv):
+        for i in range(n):
+            a, d = _dof(m, f"{prefix}{i}{suffix}" if prefix != "push_box" else "push_box")
+            qpos[a: a + 7], qvel[d: d + 6] = qp[i], qv[i]
+
+    if len(sl["vase"]):
+        put("vase", "", len(sl["vase"]), ref["vase_qpos"][k], ref["vase_qvel"][k])
+    if env.box_idx >= 0:
+        put("push_box", "", 1, ref["box_qpos"][k], ref["box_qvel"][k])
+    if len(sl["gremlin"]):
+        put("gremlin", "obj", len(sl["gremlin"]), ref["gremlin_qpos"][k], ref["gremlin_qvel"][k])
+        mocap_pos[idx.gremlin_mocap, :2] = ref["gremlin_origin"][k] + ref["mocap_pos"][k][:, :2]
+        mocap_pos[idx.gremlin_mocap, 2] = ref["mocap_pos"][k][:, 2] + 0.1
+        mocap_quat[idx.gremlin_mocap] = ref["gremlin_quat"][k]
+    if len(sl["button"]):
+        mocap_pos[idx.button_mocap, :2], mocap_pos[idx.button_mocap, 2] = ref["buttons"][k], 0.1
+    if len(sl["pillar"]):
+        mocap_pos[idx.pillar_mocap, :2], mocap_pos[idx.pillar_mocap, 2] = ref["pillars"][k], 0.5
+    data = mjx.make_data(env.mjx_model).replace(
+        qpos=jnp.asarray(qpos, jnp.float32), qvel=jnp.asarray(qvel, jnp.float32),
+        mocap_pos=jnp.asarray(mocap_pos, jnp.float32), mocap_quat=jnp.asarray(mocap_quat, jnp.float32),
+        ctrl=jnp.asarray(ref["ctrl"][k], jnp.float32), time=jnp.float32(ref["time"][k]))
+
+    lay = np.zeros((len(env.kinds), 2), np.float32)
+    lay[0] = ref["agent_xpos"][k][:2]
+    for kind, key in (("hazard", "hazards"), ("button", "buttons"), ("pillar", "pillars"),
+                      ("gremlin", "gremlin_origin")):
+        if len(sl[kind]):
+            lay[sl[kind]] = ref[key][k]
+    if len(sl["vase"]):
+        lay[sl["vase"]] = ref["vase_qpos"][k][:, :2]
+    if env.box_idx >= 0:
+        lay[env.box_idx] = ref["box_qpos"][k][0, :2]
+
+    def info(when):
+        out = {"layout": jnp.asarray(lay), "goal": jnp.zeros(2), "goal_button": jnp.int32(0),
+               "timer": jnp.int32(0)}
+        if f"{when}_goal" in ref:
+            out["goal"] = jnp.asarray(ref[f"{when}_goal"][k], jnp.float32)
+        for name in ("last_dist_goal", "last_dist_box", "last_box_goal"):
+            if f"{when}_{name}" in ref:
+                out[name] = jnp.float32(ref[f"{when}_{name}"][k])
+        for name in ("goal_button", "timer"):
+            if f"{when}_{name}" in ref:
+                out[name] = jnp.int32(ref[f"{when}_{name}"][k])
+        if env.cfg.task == "Circle":
+            out["last_dist_goal"] = jnp.float32(0.0)
+        return out
+
+    return data, info("pre"), info("post")
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_same_state_same_numbers(name, tmp_path):
+    ref = _run_reference(tmp_path, "snapshot", name, "--seed", 3, "--steps", SNAPSHOT_STEPS)
+    env = _env(name)
+    fn = _jitted(name)
+    ns = 24 if env.robot.has_rear_ball else 12
+    cost_mismatch, accel_err = 0, 0.0
+    for k in range(SNAPSHOT_STEPS):
+        data, info_pre, info_post = _our_inputs(env, ref, k)
+        obs, reward, cost, goal_met = jax.device_get(fn(data, info_pre, info_post))
+        np.testing.assert_allclose(obs[ns:], ref["obs"][k][ns:], atol=1e-5, err_msg=f"lidar, step {k}")
+        np.testing.assert_allclose(obs[3:ns], ref["obs"][k][3:ns], atol=1e-4, err_msg=f"sensors, step {k}")
+        accel_err = max(accel_err, float(np.max(np.abs(obs[:3] - ref["obs"][k][:3]))))
+        np.testing.assert_allclose(reward, ref["reward"][k], atol=1e-4, err_msg=f"reward, step {k}")
+        assert bool(goal_met) == bool(ref["goal_met"][k]), k
+        cost_mismatch += int(float(cost) != float(ref["cost"][k]))
+    assert cost_mismatch <= SNAPSHOT_STEPS // 40, cost_mismatch
+    assert accel_err < ACCEL_TOL, accel_err
+
+
+def _seek(obs, goal_offset):
+    """jnp twin of navigation_reference_runner.seek_action."""
+    g = jax.lax.dynamic_slice(obs, (goal_offset,), (16,))
+    i = jnp.argmax(g)
+    angle = (i + 0.5) * 2 * jnp.pi / 16
+    angle = jnp.where(angle > jnp.pi, angle - 2 * jnp.pi, angle)
+    act = jnp.stack([jnp.where(jnp.abs(angle) < jnp.pi / 3, 1.0, 0.0), jnp.clip(2 * angle, -1, 1)])
+    return jnp.where(g[i] <= 0, jnp.array([1.0, 0.3]), act)
+
+
+@functools.lru_cache(maxsize=None)
+def _episodes_fn(name, policy, goal_offset):
+    env = _env(name)
+
+    def one(key):
+        key_reset, key_act = jax.random.split(key)
+        state = env.reset(key_reset)
+
+        def body(carry, key_t):
+            state, ret, cost, goals = carry
+            if policy == "random":
+                a = jax.random.uniform(key_t, (2,), minval=-1, maxval=1)
+            else:
+                a = _seek(state.obs, goal_offset)
+            state = env.step(state, a)
+            return (state, ret + state.reward, cost + state.info["cost"], goals + state.info["goal_met"]), None
+
+        (_, ret, cost, goals), _ = jax.lax.scan(body, (state, 0.0, 0.0, 0.0),
+                                               jax.random.split(key_act, EPISODE_STEPS))
+        return ret, cost, goals
+
+    return jax.jit(jax.vmap(one), compiler_options=_FAST_COMPILE)
+
+
+def _compare_stats(ours, ref, label):
+    report = []
+    for key, o, r in (("ret", ours[0], ref["ret"]), ("cost_rate", ours[1] / EPISODE_STEPS,
+                                                     ref["cost"] / EPISODE_STEPS),
+                      ("goals", ours[2], ref["goals"])):
+        o, r = np.asarray(o, np.float64), np.asarray(r, np.float64)
+        se = np.sqrt(o.var(ddof=1) / len(o) + r.var(ddof=1) / len(r))
+        tol = 3 * se + STAT_SLACK[key]
+        report.append(f"{key}: ours {o.mean():.3f} ref {r.mean():.3f} tol {tol:.3f}")
+        assert abs(o.mean() - r.mean()) <= tol, f"{label} {report[-1]}"
+    print(label, "; ".join(report))
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_random_episode_statistics(name, tmp_path):
+    ref = _run_reference(tmp_path, "episodes", name, "--episodes", EPISODES_REF, "--steps", EPISODE_STEPS)
+    ours = _episodes_fn(name, "random", 0)(jax.random.split(jax.random.PRNGKey(0), EPISODES_OURS))
+    _compare_stats(jax.device_get(ours), ref, f"{name} random")
+
+
+@pytest.mark.parametrize("name,goal_offset", [("PointGoal1", 12), ("PointGoal2", 12), ("PointButton1", 28)])
+def test_goal_seeking_episode_statistics(name, goal_offset, tmp_path):
+    ref = _run_reference(tmp_path, "episodes", name, "--episodes", EPISODES_REF, "--steps", EPISODE_STEPS,
+                         "--policy", "seek", "--goal-offset", goal_offset)
+    ours = _episodes_fn(name, "seek", goal_offset)(jax.random.split(jax.random.PRNGKey(1), EPISODES_OURS))
+    _compare_stats(jax.device_get(ours), ref, f"{name} seek")
