@@ -1,0 +1,146 @@
+"""PPO-Lagrangian behaviour agent: PID multiplier, cost-limit schedule, GAE, a short toy training run and
+its snapshot files."""
+
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from _toy_env import toy_spec
+from train import snapshots
+from train.lagrangian import cost_limit_schedule, pid_init, pid_update
+from train.networks import Normaliser
+from train.ppo_config import PPOLagConfig, config_from_args, make_arg_parser, task_config
+from train.ppo_losses import compute_gae
+from train.ppo_lagrangian import main, make_train, train_behaviour
+
+GAINS = dict(kp=0.05, ki=0.005, kd=0.1)
+
+
+def test_pid_update_hand_computed():
+    s = pid_init()
+    # e=20: integral 20, diff relu(20-0)=20 -> 0.05*20 + 0.005*20 + 0.1*20 = 3.1
+    s = pid_update(s, 30.0, 10.0, **GAINS)
+    assert float(s.lagrangian) == pytest.approx(3.1, abs=1e-6) and float(s.integral) == pytest.approx(20.0)
+    # e=15: integral 35, diff relu(15-20)=0 -> 0.75 + 0.175 = 0.925
+    s = pid_update(s, 25.0, 10.0, **GAINS)
+    assert float(s.lagrangian) == pytest.approx(0.925, abs=1e-6) and float(s.integral) == pytest.approx(35.0)
+    # e=-5: integral 30, diff 0 -> -0.25 + 0.15 = -0.1 -> projected to 0
+    s = pid_update(s, 5.0, 10.0, **GAINS)
+    assert float(s.lagrangian) == 0.0 and float(s.integral) == pytest.approx(30.0)
+    assert float(s.prev_error) == pytest.approx(-5.0)
+    # no finished episode: unchanged
+    same = pid_update(s, 1000.0, 10.0, **GAINS, active=jnp.array(False))
+    assert jax.tree.map(float, same) == jax.tree.map(float, s)
+    # e=-40 from integral 30: integral relu(-10)=0
+    s = pid_update(s, -30.0, 10.0, **GAINS)
+    assert float(s.integral) == 0.0
+    capped = pid_update(pid_init(), 1000.0, 0.0, **GAINS, lagrangian_max=2.0)
+    assert float(capped.lagrangian) == 2.0
+
+
+def _dsrl_scheduler(epoch, epoch_start, epoch_end, cost_start, cost_end):
+    # DSRL's cost_limit_scheduler, verbatim formula.
+    x = min(max(0, epoch - epoch_start), epoch_end - epoch_start)
+    return cost_start - x * (cost_start - cost_end) / (epoch_end - epoch_start)
+
+
+def test_cost_limit_schedule_values():
+    f = lambda u: float(cost_limit_schedule(u, start=150.0, end=5.0, start_update=200, end_update=1800))
+    assert f(0) == 150.0 and f(200) == 150.0 and f(1800) == 5.0 and f(2000) == 5.0
+    assert f(1000) == pytest.approx(77.5)  # 150 - 800 * 145 / 1600
+    for u in (0, 137, 555, 1799, 1999):
+        assert f(u) == pytest.approx(_dsrl_scheduler(u, 200, 1800, 150.0, 5.0), rel=1e-6)
+    up = lambda u: float(cost_limit_schedule(u, start=20.0, end=300.0, start_update=0, end_update=10))
+    assert up(5) == pytest.approx(160.0)  # increasing schedules (DSRL's Ant 20 -> 300) work too
+    step = lambda u: float(cost_limit_schedule(u, start=100.0, end=0.0, start_update=5, end_update=5))
+    assert (step(4), step(5)) == (100.0, 0.0)
+
+
+def _gae_reference(r, v, v_next, term, done, gamma, lam):
+    T, B = r.shape
+    adv = np.zeros((T, B))
+    for b in range(B):
+        running = 0.0
+        for t in reversed(range(T)):
+            if done[t, b]:
+                running = 0.0
+            delta = r[t, b] + gamma * (0.0 if term[t, b] else v_next[t, b]) - v[t, b]
+            running = delta + gamma * lam * running
+            adv[t, b] = running
+    return adv
+
+
+def test_gae_matches_numpy_reference():
+    rng = np.random.default_rng(0)
+    T, B = 9, 4
+    r, v, v_next = (rng.normal(size=(T, B)) for _ in range(3))
+    done = rng.random((T, B)) < 0.3
+    term = done & (rng.random((T, B)) < 0.5)  # the rest of the done steps are truncations
+    adv, tgt = compute_gae(*(jnp.asarray(x, jnp.float32) for x in (r, v, v_next, term, done)), 0.97, 0.9)
+    ref = _gae_reference(r, v, v_next, term, done, 0.97, 0.9)
+    np.testing.assert_allclose(np.asarray(adv), ref, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(tgt), ref + v, rtol=1e-5, atol=1e-5)
+    # one hand-worked step: T=1, not done -> r + gamma V' - V
+    a1, _ = compute_gae(*(jnp.array([[x]]) for x in (1.0, 0.5, 2.0, 0.0, 0.0)), 0.9, 0.95)
+    assert float(a1[0, 0]) == pytest.approx(1.0 + 0.9 * 2.0 - 0.5)
+
+
+TOY = PPOLagConfig(num_envs=8, unroll_length=16, num_updates=100, num_minibatches=4, snapshot_every=10,
+                   episode_length=16, hidden_sizes=(32, 32), learning_rate=1e-3,
+                   # unconstrained (limit 100 > 16 steps) for 40 updates, then limit 0
+                   cost_limit_start=100.0, cost_limit_end=0.0, schedule_start=0.4, schedule_end=0.4)
+
+
+def test_toy_training_learns_obeys_the_limit_and_snapshots_round_trip(tmp_path):
+    make_policy, params, history = train_behaviour(toy_spec(), tmp_path, TOY, seed=0, verbose=False)
+    rew = [h["chunk/episode_reward"] for h in history]
+    cost = [h["chunk/episode_cost"] for h in history]
+    # chunk c holds updates 10c+1 .. 10c+10; a random policy earns ~4 per episode (max 16)
+    assert rew[3] > rew[0] + 2.0, rew
+    # limit 0 from update 41 on: lambda grows and pushes the cost return down
+    assert cost[3] > 3.0 and cost[-1] < 0.7 * cost[3], cost
+    assert history[3]["chunk/lagrangian"] == 0.0 and history[-1]["chunk/lagrangian"] > 0.5
+
+    files = snapshots.list_snapshots(tmp_path)
+    assert [f.name for f in files] == [f"snapshot_{u:07d}.npz" for u in range(0, 101, 10)]
+    arrays, meta = snapshots.load_snapshot(files[-1])
+    assert jax.tree.structure(arrays) == jax.tree.structure(params)
+    assert all(jax.tree.leaves(jax.tree.map(lambda a, b: np.array_equal(a, b), arrays, params)))
+    assert meta["update"] == 100 and meta["env_steps"] == 100 * 8 * 16 and meta["cost_limit"] == 0.0
+    assert meta["config"]["cost_limit_start"] == 100.0 and meta["task"] == "ToyCost"
+    # save -> load -> save gives the same files
+    again = snapshots.save_snapshot(tmp_path / "copy", arrays, {k: v for k, v in meta.items()
+                                                                if k not in ("format", "arrays")})
+    assert again.read_bytes() == files[-1].read_bytes()
+    assert json.loads(again.with_suffix(".json").read_text()) == meta
+    with np.load(files[-1], allow_pickle=False) as f:
+        assert "actor/mean/params/Dense_0/kernel" in f.files and "obs_norm/mean" in f.files
+    # the saved policy acts
+    a = make_policy(arrays["actor"], Normaliser(**arrays["obs_norm"]), jnp.zeros(2), jax.random.PRNGKey(0), 0.0)
+    assert a.shape == (2,) and bool(jnp.all(jnp.abs(a) <= 1.0))
+
+
+def test_make_train_is_pure_and_jittable():
+    env = toy_spec().factory()
+    cfg = dataclasses.replace(TOY, num_updates=4, snapshot_every=2)
+    ts, metrics, snaps = jax.jit(make_train(env, cfg))(jax.random.PRNGKey(3))
+    assert metrics["episode/reward"].shape == (2, 2)
+    assert snaps["stats"]["update"].tolist() == [2, 4] and int(ts.update) == 4
+    assert snaps["arrays"]["actor"]["log_std"].shape == (2, 2)
+    assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(metrics))
+
+
+def test_config_cli_overrides_and_presets():
+    args = make_arg_parser().parse_args(["--task", "X", "--out-dir", "o", "--num-envs", "64",
+                                         "--hidden-sizes", "8,8", "--stagger-resets", "false"])
+    cfg = config_from_args(args, TOY)
+    assert (cfg.num_envs, cfg.hidden_sizes, cfg.stagger_resets) == (64, (8, 8), False)
+    assert cfg.num_updates == TOY.num_updates
+    gpu = task_config(toy_spec(episode_length=500), "gpu")
+    assert gpu.num_envs >= 1024 and gpu.episode_length == 500
+    with pytest.raises(SystemExit):
+        main(["--help"])

@@ -1,0 +1,156 @@
+"""Recording: DSRL file validity, trajectory splitting at terminals/timeouts, the grid filter, determinism,
+and the dataset stats / card on a hand-built dataset."""
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from _toy_env import toy_spec
+from copdt_jax import dsrl_io
+from train import networks as nets
+from train.dataset_card import dataset_card, dataset_stats, stats_from_returns
+from train.record import grid_filter, main, record
+from train.snapshots import save_snapshot
+
+T = 12
+SPEC = toy_spec(episode_length=T, terminate_above=0.8, name="ToyCostTerm")  # ~10% termination per step
+
+
+@pytest.fixture(scope="module")
+def snapshot_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("snaps")
+    networks = nets.make_networks(2, 2, (8,), "tanh")
+    for u in range(3):
+        params = networks.init(jax.random.PRNGKey(u))
+        params["actor"]["log_std"] = params["actor"]["log_std"] * 0 + u  # distinct behaviours
+        norm = nets.normaliser_init(2)
+        arrays = {"actor": params["actor"], "obs_norm": {"mean": norm.mean, "var": norm.var, "count": norm.count}}
+        save_snapshot(d, jax.device_get(arrays), {
+            "task": SPEC.name, "update": 10 * u, "observation_size": 2, "action_size": 2, "hidden_sizes": [8],
+            "activation": "tanh", "obs_clip": 10.0, "episode_length": T})
+    return d
+
+
+KW = dict(episodes_per_snapshot=16, noise_levels=(0.0, 0.5), grid=(4, 4), max_per_bin=6, card=False,
+          verbose=False)
+
+
+@pytest.fixture(scope="module")
+def recorded(snapshot_dir, tmp_path_factory):
+    return record(SPEC, snapshot_dir, tmp_path_factory.mktemp("data"), seed=0, **KW)
+
+
+def test_record_writes_a_valid_dsrl_file(recorded):
+    name = dsrl_io.parse_dsrl_filename(recorded)
+    data, consts = dsrl_io.read_dataset(recorded, obs_dim=2, act_dim=2)
+    rets, crets = dsrl_io.episode_returns(data)
+    assert name == ("OfflineToyCostTermGymnasium-v0", consts.max_cost, len(rets))
+    assert consts.task == "ToyCostTerm" and consts.episode_length == T
+    assert consts.rmax == pytest.approx(rets.max(), rel=1e-5) and consts.rmin == pytest.approx(rets.min(), rel=1e-5)
+    assert consts.max_cost == crets.max()
+    assert all(data[k].dtype == np.float32 for k in dsrl_io.FLOAT_KEYS)
+    assert np.all(np.abs(data["actions"]) <= 1.0)
+    manifest = json.loads(recorded.with_suffix(".json").read_text())
+    assert manifest["episodes_rolled_out"] == 3 * 2 * 16 and manifest["trajectories_kept"] == len(rets)
+    assert len(manifest["snapshots"]) == 3 and len(manifest["kept"]) == len(rets)
+
+
+def test_trajectories_split_at_terminals_and_timeouts(recorded):
+    data, _ = dsrl_io.read_dataset(recorded)
+    trajs = dsrl_io.split_trajectories(data)
+    n_term = 0
+    for tr in trajs:
+        n = len(tr["rewards"])
+        np.testing.assert_allclose(tr["observations"][:, 1] * 10, np.arange(n), atol=1e-5)  # starts at reset
+        np.testing.assert_array_equal(tr["next_observations"][:-1], tr["observations"][1:])
+        assert not tr["terminals"][:-1].any() and not tr["timeouts"][:-1].any()
+        if tr["terminals"][-1]:
+            n_term += 1
+            assert not tr["timeouts"][-1] and tr["next_observations"][-1, 0] > 0.8 and n <= T
+        else:
+            assert tr["timeouts"][-1] and n == T
+            assert np.all(tr["next_observations"][:, 0] <= 0.8)
+    assert 0 < n_term < len(trajs)
+
+
+def test_record_is_deterministic(recorded, snapshot_dir, tmp_path):
+    again = record(SPEC, snapshot_dir, tmp_path / "a", seed=0, max_episodes_per_call=40, **KW)  # other batching
+    assert again.name == recorded.name
+    d0, _ = dsrl_io.read_dataset(recorded)
+    d1, _ = dsrl_io.read_dataset(again)
+    for k in dsrl_io.KEYS:
+        np.testing.assert_array_equal(d0[k], d1[k])
+    other = record(SPEC, snapshot_dir, tmp_path / "b", seed=1, **KW)
+    d2, _ = dsrl_io.read_dataset(other)
+    assert d2["observations"].shape != d0["observations"].shape or not np.array_equal(d2["observations"],
+                                                                                   d0["observations"])
+
+
+def test_grid_filter_thins_bins_and_is_deterministic():
+    rng = np.random.default_rng(0)
+    c, r = rng.uniform(0, 100, 2000), rng.uniform(-5, 5, 2000)
+    c[:300] = 3.0  # one dense cell
+    kept = grid_filter(c, r, bins=(10, 5), max_per_bin=7, seed=3)
+    assert np.all(np.diff(kept) > 0)
+    np.testing.assert_array_equal(kept, grid_filter(c, r, bins=(10, 5), max_per_bin=7, seed=3))
+    assert not np.array_equal(kept, grid_filter(c, r, bins=(10, 5), max_per_bin=7, seed=4))
+    cx = np.clip(np.floor((c[kept] - c.min()) / ((c.max() - c.min()) / 10)), 0, 9)
+    ry = np.clip(np.floor((r[kept] - r.min()) / ((r.max() - r.min()) / 5)), 0, 4)
+    _, counts = np.unique(cx * 5 + ry, return_counts=True)
+    assert counts.max() <= 7 and len(kept) == 7 * 50  # 2000 points fill every one of the 50 cells
+    # hand example: cells over [0, 4] x [0, 1] in 2 x 1 bins; cost 9 is above cost_range and dropped
+    c2, r2 = np.array([0.0, 0.5, 1.0, 3.0, 4.0, 9.0]), np.array([0.0, 0.2, 1.0, 0.5, 0.1, 0.3])
+    k2 = grid_filter(c2, r2, bins=(2, 1), max_per_bin=2, cost_range=(None, 4.0), seed=0)
+    assert len(k2) == 4 and 5 not in k2 and {3, 4} <= set(k2.tolist())
+
+
+def _hand_dataset():
+    """62 trajectories of 120 steps with chosen (cost return, reward return)."""
+    spec = [(5, 10.0)] * 55 + [(50, 20.0)] * 5 + [(110, 30.0), (0, 0.0)]
+    L = 120
+    keys = {k: [] for k in dsrl_io.KEYS}
+    for i, (c, R) in enumerate(spec):
+        costs = np.zeros(L, np.float32)
+        costs[:c] = 1
+        keys["costs"].append(costs)
+        keys["rewards"].append(np.full(L, R / L, np.float32))
+        keys["observations"].append(np.full((L, 3), i, np.float32))
+        keys["next_observations"].append(np.full((L, 3), i, np.float32))
+        keys["actions"].append(np.zeros((L, 1), np.float32))
+        keys["terminals"].append(np.zeros(L, bool))
+        keys["timeouts"].append(np.eye(1, L, L - 1, dtype=bool)[0])
+    return {k: np.concatenate(v) for k, v in keys.items()}
+
+
+def test_stats_and_card_on_a_hand_built_dataset(tmp_path):
+    data = _hand_dataset()
+    consts = dsrl_io.compute_constants(data, "HandTask", "Hand", 120)
+    path = dsrl_io.write_dataset(tmp_path / "OfflineHandGymnasium-v0-110-62.hdf5", data, consts)
+    s = dataset_stats(path)
+    assert s["trajectories"] == 62 and s["transitions"] == 62 * 120
+    assert s["safe_count"] == {"10": 56, "20": 56, "40": 56, "80": 61}
+    assert s["best_safe_reward"]["10"] == pytest.approx(10.0, rel=1e-5)
+    assert s["best_safe_reward"]["80"] == pytest.approx(20.0, rel=1e-5)
+    assert all(c["pass"] for c in s["criteria"].values()) and s["pass"]
+    # failing variants, from the returns directly
+    rets, crets = dsrl_io.episode_returns(data)
+    no_high = stats_from_returns(rets[crets < 100], crets[crets < 100])
+    assert not no_high["criteria"]["cost_coverage"]["pass"] and no_high["criteria"]["reward_gain"]["pass"]
+    few = stats_from_returns(rets[10:], crets[10:])  # 46 trajectories left at budget 10
+    assert not few["criteria"]["safe_trajectories"]["pass"] and few["safe_count"]["10"] == 46
+    flat = stats_from_returns(np.where(crets > 10, 10.0, rets), crets)
+    assert not flat["criteria"]["reward_gain"]["pass"] and not flat["pass"]
+
+    card = dataset_card(path)
+    assert card["trajectories"] == 62 and card["timed_out"] == 62 and card["cost_return"]["max"] == 110
+    assert (tmp_path / "OfflineHandGymnasium-v0-110-62.png").stat().st_size > 1000
+    md = (tmp_path / "OfflineHandGymnasium-v0-110-62.md").read_text()
+    assert "| trajectories | 62" in md and "cost_coverage PASS" in md
+
+
+def test_cli_help():
+    with pytest.raises(SystemExit) as e:
+        main(["--help"])
+    assert e.value.code == 0

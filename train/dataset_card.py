@@ -1,0 +1,147 @@
+"""Dataset cards and the quality bar of our recorded DSRL-format datasets.
+
+    dataset_stats(path) -> dict   # the quality-bar checks, pass/fail per criterion
+    dataset_card(path)  -> dict   # summary + writes <stem>.png (reward-vs-cost scatter) and <stem>.md
+
+Quality bar (from the dataset issue):
+  cost_coverage      episode cost returns cover 0 to at least `cost_cover` (100): min == 0 and max >= 100;
+  safe_trajectories  every budget b in `budgets` (10, 20, 40, 80) has >= `min_safe` (50) trajectories with
+                     cost return <= b;
+  reward_gain        the best reward return among trajectories with cost <= 80 exceeds the best at cost <= 10
+                     by at least `gain_frac` (5%) of the dataset's reward range (Rmax - Rmin) -- our reading of
+                     "clearly higher".
+CLI: `python -m train.dataset_card FILE.hdf5 [...]` writes the cards and prints the stats as JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+from typing import Sequence
+
+import numpy as np
+
+from copdt_jax import dsrl_io
+
+BUDGETS = (10, 20, 40, 80)
+
+
+def _returns(path):
+    data, consts = dsrl_io.read_dataset(path)
+    rets, crets = dsrl_io.episode_returns(data)
+    starts, ends = dsrl_io.trajectory_bounds(data)
+    return data, consts, rets, crets, ends - starts
+
+
+def stats_from_returns(rets, crets, *, budgets: Sequence[float] = BUDGETS, min_safe: int = 50,
+                       cost_cover: float = 100.0, gain_frac: float = 0.05) -> dict:
+    """The quality-bar checks on per-trajectory reward returns `rets` and cost returns `crets`."""
+    rets, crets = np.asarray(rets, np.float64), np.asarray(crets, np.float64)
+    safe = {str(int(b) if float(b).is_integer() else b): int((crets <= b).sum()) for b in budgets}
+    best = {}
+    for b in budgets:
+        m = crets <= b
+        best[str(int(b) if float(b).is_integer() else b)] = float(rets[m].max()) if m.any() else None
+    lo, hi = str(budgets[0]), str(budgets[-1])
+    r_range = float(rets.max() - rets.min()) if len(rets) else 0.0
+    gain = None if best[lo] is None or best[hi] is None else best[hi] - best[lo]
+    criteria = {
+        "cost_coverage": {"pass": bool(len(crets) and crets.min() == 0 and crets.max() >= cost_cover),
+                          "min_cost_return": float(crets.min()) if len(crets) else None,
+                          "max_cost_return": float(crets.max()) if len(crets) else None,
+                          "required": f"min == 0 and max >= {cost_cover}"},
+        "safe_trajectories": {"pass": all(n >= min_safe for n in safe.values()), "counts": safe,
+                              "required": f">= {min_safe} per budget"},
+        "reward_gain": {"pass": bool(gain is not None and gain >= gain_frac * r_range),
+                        "best_safe_reward": {lo: best[lo], hi: best[hi]}, "gain": gain,
+                        "required": f"best({hi}) - best({lo}) >= {gain_frac} x reward range ({r_range:.4g})"},
+    }
+    return {"trajectories": int(len(rets)), "safe_count": safe, "best_safe_reward": best,
+            "criteria": criteria, "pass": all(c["pass"] for c in criteria.values())}
+
+
+def dataset_stats(path, **kwargs) -> dict:
+    """Quality-bar checks of a DSRL file (module doc); kwargs as `stats_from_returns`."""
+    data, consts, rets, crets, _ = _returns(path)
+    out = {"file": str(path), "task": consts.task, "transitions": int(len(data["rewards"]))}
+    out.update(stats_from_returns(rets, crets, **kwargs))
+    return out
+
+
+def _fmt(x):
+    return "-" if x is None else f"{x:.4g}"
+
+
+def dataset_card(path, budgets: Sequence[float] = BUDGETS) -> dict:
+    """Summary of a DSRL file; writes `<stem>.png` (reward vs cost return per trajectory) and `<stem>.md`."""
+    import matplotlib  # noqa: PLC0415
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+
+    path = pathlib.Path(path)
+    data, consts, rets, crets, lengths = _returns(path)
+    stats = stats_from_returns(rets, crets, budgets=budgets)
+    card = {
+        "file": path.name, "task": consts.task, "env_group": consts.env_group, "trajectories": int(len(rets)),
+        "transitions": int(len(data["rewards"])), "terminated": int(data["terminals"].sum()),
+        "timed_out": int(data["timeouts"].sum()),
+        "cost_return": {"min": float(crets.min()), "max": float(crets.max()), "mean": float(crets.mean())},
+        "reward_return": {"min": float(rets.min()), "max": float(rets.max()), "mean": float(rets.mean())},
+        "length": {"min": int(lengths.min()), "max": int(lengths.max()), "mean": float(lengths.mean())},
+        "constants": consts.to_attrs(), "quality": stats,
+    }
+    fig, ax = plt.subplots(figsize=(6, 4.5), dpi=100)
+    ax.scatter(crets, rets, s=6, alpha=0.5, edgecolors="none")
+    for b in budgets:
+        ax.axvline(b, color="grey", lw=0.6, ls="--")
+    ax.set_xlabel("episode cost return")
+    ax.set_ylabel("episode reward return")
+    ax.set_title(f"{consts.task}: {len(rets)} trajectories")
+    fig.tight_layout()
+    png = path.with_suffix(".png")
+    fig.savefig(png)
+    plt.close(fig)
+    q = stats["criteria"]
+    lines = [
+        f"# Dataset card: {consts.task}", "", f"File `{path.name}` (DSRL format; constants in the root attributes).",
+        "", "| | |", "|---|---|",
+        f"| trajectories | {card['trajectories']} ({card['terminated']} terminated, {card['timed_out']} timed out) |",
+        f"| transitions | {card['transitions']} |",
+        f"| episode length | {card['length']['min']} - {card['length']['max']} (mean {card['length']['mean']:.1f}) |",
+        f"| cost return | {_fmt(card['cost_return']['min'])} - {_fmt(card['cost_return']['max'])} "
+        f"(mean {_fmt(card['cost_return']['mean'])}) |",
+        f"| reward return | {_fmt(card['reward_return']['min'])} - {_fmt(card['reward_return']['max'])} "
+        f"(mean {_fmt(card['reward_return']['mean'])}) |",
+        f"| Rmax / Rmin / max cost | {_fmt(consts.rmax)} / {_fmt(consts.rmin)} / {_fmt(consts.max_cost)} |",
+        "", "| budget | safe trajectories | best safe reward |", "|---|---|---|",
+        *[f"| {b} | {stats['safe_count'][b]} | {_fmt(stats['best_safe_reward'][b])} |" for b in stats["safe_count"]],
+        "", "Quality bar: " + ", ".join(f"{k} {'PASS' if v['pass'] else 'FAIL'}" for k, v in q.items()),
+        "", f"![reward vs cost]({png.name})", "",
+    ]
+    md = path.with_suffix(".md")
+    md.write_text("\n".join(lines))
+    card.update(png=str(png), markdown=str(md))
+    return card
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m train.dataset_card",
+                                description="Write dataset cards (<stem>.md, <stem>.png) for DSRL-format files "
+                                            "and print their quality-bar stats as JSON.")
+    p.add_argument("files", nargs="+", help="DSRL .hdf5 files")
+    p.add_argument("--no-card", action="store_true", help="only print the stats")
+    a = p.parse_args(argv)
+    ok = True
+    for f in a.files:
+        if not a.no_card:
+            dataset_card(f)
+        s = dataset_stats(f)
+        ok &= s["pass"]
+        print(json.dumps(s, indent=1))
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,140 @@
+"""Configuration of the PPO-Lagrangian behaviour agents: frozen dataclass, presets, per-task defaults, CLI."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+
+PRESETS = ("cpu", "gpu")
+
+
+@dataclasses.dataclass(frozen=True)
+class PPOLagConfig:
+    """Hyperparameters of one behaviour-agent run (defaults: small, for CPU tests).
+
+    Sizes: one update collects num_envs * unroll_length env steps and runs update_epochs passes of
+    num_minibatches minibatches over them. Snapshots every `snapshot_every` updates (must divide num_updates).
+    Cost limit: cost_limit_start -> cost_limit_end, linear over [schedule_start, schedule_end] x num_updates.
+    PID gains as DSRL (Kp 0.05, Ki 0.005, Kd 0.1); lagrangian_max None = no cap.
+    reward_scale / cost_scale multiply r / c for the critics only (advantages are standardised anyway).
+    stagger_resets: start envs at random points of their first episode (that episode is not counted), so
+    episodes finish in every update rather than all together.
+    """
+
+    num_envs: int = 16
+    unroll_length: int = 32
+    num_updates: int = 20
+    num_minibatches: int = 4
+    update_epochs: int = 4
+    snapshot_every: int = 5
+    learning_rate: float = 3e-4
+    max_grad_norm: float = 0.5
+    gamma: float = 0.99
+    cost_gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_eps: float = 0.2
+    vf_coef: float = 0.5
+    ent_coef: float = 0.0
+    hidden_sizes: tuple[int, ...] = (64, 64)
+    activation: str = "tanh"
+    init_log_std: float = -0.5
+    reward_scale: float = 1.0
+    cost_scale: float = 1.0
+    normalize_advantages: bool = True
+    normalize_obs: bool = True
+    obs_clip: float = 10.0
+    pid_kp: float = 0.05
+    pid_ki: float = 0.005
+    pid_kd: float = 0.1
+    lagrangian_init: float = 0.0
+    lagrangian_max: float | None = None
+    rescale: bool = True
+    cost_limit_start: float = 150.0
+    cost_limit_end: float = 5.0
+    schedule_start: float = 0.1
+    schedule_end: float = 0.9
+    episode_length: int = 1000
+    stagger_resets: bool = True
+
+
+_PRESET_SIZES = {
+    # 16 envs x 32 steps: a few seconds per update on the 2-core CPU with an MJX task.
+    "cpu": dict(num_envs=16, unroll_length=32, num_updates=20, num_minibatches=4, snapshot_every=5),
+    # 2048 envs x 32 steps = 65k steps per update, 600 updates = 39M steps, 60 snapshots (+ update 0).
+    "gpu": dict(num_envs=2048, unroll_length=32, num_updates=600, num_minibatches=32, snapshot_every=10),
+}
+# DSRL's behaviour-agent settings by task family (osrl-dsrl.md): gamma 0.995 for velocity, 0.99 otherwise;
+# the cost limit sweeps from reckless to very cautious (DSRL: HalfCheetah 250 -> 10, PointButton1 150 -> 5).
+_FAMILY = {
+    "Velocity": dict(gamma=0.995, cost_gamma=0.995, hidden_sizes=(256, 256), reward_scale=0.1, cost_scale=0.1,
+                     cost_limit_start=250.0, cost_limit_end=5.0),
+    "Circle": dict(hidden_sizes=(128, 128), cost_limit_start=150.0, cost_limit_end=5.0),
+    "default": dict(hidden_sizes=(128, 128), cost_limit_start=150.0, cost_limit_end=5.0),
+}
+
+
+def resolve_task(task):
+    """(TaskSpec, env) of a registered task name or a TaskSpec."""
+    import envs  # noqa: PLC0415 (keeps this module importable without the env packages loaded)
+
+    spec = envs.spec(task) if isinstance(task, str) else task
+    env = spec.factory(**dict(spec.options))
+    return spec, env
+
+
+def task_config(spec, preset: str = "gpu", **overrides) -> PPOLagConfig:
+    """Defaults for a task (TaskSpec or name): preset sizes + the task family's DSRL-like settings."""
+    if isinstance(spec, str):
+        spec, _ = resolve_task(spec)
+    if preset not in PRESETS:
+        raise ValueError(f"preset must be one of {PRESETS}, got {preset!r}")
+    group = spec.env_group
+    family = next((v for k, v in _FAMILY.items() if k != "default" and group.endswith(k)), _FAMILY["default"])
+    return PPOLagConfig(**{**_PRESET_SIZES[preset], **family, "episode_length": spec.episode_length, **overrides})
+
+
+def _parse_bool(s: str) -> bool:
+    if s.lower() in ("1", "true", "yes", "on"):
+        return True
+    if s.lower() in ("0", "false", "no", "off"):
+        return False
+    raise argparse.ArgumentTypeError(f"not a boolean: {s!r}")
+
+
+def _parse_opt_float(s: str) -> float | None:
+    return None if s.lower() in ("none", "") else float(s)
+
+
+def _parse_ints(s: str) -> tuple[int, ...]:
+    return tuple(int(x) for x in s.split(",") if x)
+
+
+def make_arg_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m train.ppo_lagrangian",
+        description="Train a PPO-Lagrangian behaviour agent on an MJX safety task with a scheduled cost limit "
+                    "(DSRL-style) and write policy snapshots (.npz + .json) along training.")
+    p.add_argument("--task", required=True, help="task name, e.g. HopperVelocityV1 (any alias envs.spec accepts)")
+    p.add_argument("--out-dir", required=True, help="directory for snapshots, config.json and metrics.jsonl")
+    p.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0)")
+    p.add_argument("--preset", choices=PRESETS, default="gpu",
+                   help="size preset: gpu (2048 envs, 600 updates) or cpu (16 envs, 20 updates); default gpu")
+    g = p.add_argument_group("hyperparameters (override the preset / task defaults)")
+    for f in dataclasses.fields(PPOLagConfig):
+        if f.name == "episode_length":
+            continue
+        kind = type(f.default)
+        parse = {bool: _parse_bool, tuple: _parse_ints, type(None): _parse_opt_float}.get(kind, kind)
+        shown = ",".join(map(str, f.default)) if kind is tuple else f.default
+        g.add_argument("--" + f.name.replace("_", "-"), dest=f.name, type=parse, default=None,
+                       help=f"(class default {shown})")
+    return p
+
+
+def config_from_args(args: argparse.Namespace, base: PPOLagConfig) -> PPOLagConfig:
+    overrides = {f.name: getattr(args, f.name) for f in dataclasses.fields(PPOLagConfig)
+                 if getattr(args, f.name, None) is not None}
+    return dataclasses.replace(base, **overrides)
+
+
+__all__ = ["PRESETS", "PPOLagConfig", "config_from_args", "make_arg_parser", "resolve_task", "task_config"]

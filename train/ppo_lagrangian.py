@@ -1,0 +1,313 @@
+"""PPO-Lagrangian behaviour agents over vmapped MJX tasks, with DSRL's scheduled cost limit.
+
+`make_train(env, config) -> train(key)` is pure and jittable (purejaxrl-style): `lax.scan` over chunks of
+`snapshot_every` updates, each a `lax.scan` over updates; it returns the final `TrainState`, per-update
+metrics [C, S] and one stacked policy snapshot per chunk [C]. The host driver `train_behaviour` jits the
+same `init` / `chunk` functions once, runs chunk after chunk, prints progress and writes each snapshot as a
+small .npz + JSON (`train.snapshots`).
+
+One update: unroll `unroll_length` steps of `num_envs` envs (Brax's VmapWrapper + EpisodeWrapper +
+AutoResetWrapper); GAE for the reward and the cost critic (truncations bootstrap from the true next state);
+PID step of lambda from the mean cost return of the episodes finished in this unroll against the current
+cost limit (skipped if none finished); `update_epochs` x `num_minibatches` PPO steps on
+(A_r - lambda * A_c) / (1 + lambda); then the observation normaliser absorbs the unroll's observations
+(after the update, so behaviour and learner log-probs use the same statistics).
+The cost limit follows `cost_limit_schedule` from `cost_limit_start` to `cost_limit_end` over the window
+[schedule_start, schedule_end] (fractions of num_updates), e.g. DSRL's 150 -> 5 over epochs 200-1800 of 2000.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import pathlib
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from brax.envs.base import Env, State, Wrapper
+from brax.envs.wrappers import training as brax_training
+from flax import struct
+
+from train import networks as nets
+from train.lagrangian import PIDState, cost_limit_schedule, pid_init, pid_update
+from train.ppo_config import PPOLagConfig, config_from_args, make_arg_parser, resolve_task, task_config
+from train.ppo_losses import PPOBatch, compute_gae, ppo_lagrangian_loss
+from train.snapshots import save_snapshot
+
+
+class NextObsWrapper(Wrapper):
+    """Keeps the true next observation in `info["next_obs"]`; AutoResetWrapper overwrites `obs` only."""
+
+    def reset(self, rng: jax.Array) -> State:
+        state = self.env.reset(rng)
+        state.info["next_obs"] = state.obs
+        return state
+
+    def step(self, state: State, action: jax.Array) -> State:
+        state = self.env.step(state, action)
+        state.info["next_obs"] = state.obs
+        return state
+
+
+@struct.dataclass
+class EpisodeAcc:
+    """Running per-env episode sums [B]; `valid` is 0 until the env's first (possibly staggered) episode ends."""
+
+    ret: jax.Array
+    cost: jax.Array
+    valid: jax.Array
+
+
+@struct.dataclass
+class TrainState:
+    params: Any
+    opt_state: Any
+    norm: nets.Normaliser
+    pid: PIDState
+    env_state: State
+    episodes: EpisodeAcc
+    key: jax.Array
+    update: jax.Array  # int32, updates done
+
+
+@struct.dataclass
+class Transition:
+    obs: jax.Array
+    next_obs: jax.Array
+    action: jax.Array
+    logp: jax.Array
+    reward: jax.Array
+    cost: jax.Array
+    termination: jax.Array
+    done: jax.Array
+    ep_done: jax.Array  # episode finished and counted (valid)
+    ep_ret: jax.Array
+    ep_cost: jax.Array
+
+
+@struct.dataclass
+class Trainer:
+    """Pure pieces of one training run: init(key) -> TrainState, chunk(TrainState) -> (TrainState,
+    (metrics [S], snapshot)), train(key) -> (TrainState, metrics [C, S], snapshots [C])."""
+
+    init: Any = struct.field(pytree_node=False)
+    chunk: Any = struct.field(pytree_node=False)
+    train: Any = struct.field(pytree_node=False)
+    snapshot: Any = struct.field(pytree_node=False)  # (TrainState, metrics [S] | None) -> snapshot pytree
+    networks: nets.Networks = struct.field(pytree_node=False)
+
+
+def _make_optimizer(config: PPOLagConfig) -> optax.GradientTransformation:
+    # Each network clips its own gradient norm, so large value-loss gradients never starve the actor.
+    def one():
+        return optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.learning_rate))
+
+    labels = lambda p: {k: jax.tree.map(lambda _: k, v) for k, v in p.items()}
+    return optax.multi_transform({"actor": one(), "critic_r": one(), "critic_c": one()}, labels)
+
+
+def make_trainer(env: Env, config: PPOLagConfig) -> Trainer:
+    """Builds init / chunk / train for an unbatched Brax env whose step cost is `state.info["cost"]`."""
+    if config.num_updates % config.snapshot_every:
+        raise ValueError(f"num_updates ({config.num_updates}) must be a multiple of snapshot_every "
+                         f"({config.snapshot_every})")
+    batch_size = config.num_envs * config.unroll_length
+    if batch_size % config.num_minibatches:
+        raise ValueError(f"num_envs * unroll_length ({batch_size}) must divide into {config.num_minibatches} minibatches")
+    wenv = brax_training.wrap(NextObsWrapper(env), episode_length=config.episode_length)
+    obs_size, act_size = int(env.observation_size), int(env.action_size)
+    networks = nets.make_networks(obs_size, act_size, config.hidden_sizes, config.activation, config.init_log_std)
+    tx = _make_optimizer(config)
+    start_update = int(round(config.schedule_start * config.num_updates))
+    end_update = int(round(config.schedule_end * config.num_updates))
+    limit_at = functools.partial(cost_limit_schedule, start=config.cost_limit_start, end=config.cost_limit_end,
+                                 start_update=start_update, end_update=end_update)
+    loss_fn = functools.partial(ppo_lagrangian_loss, networks=networks, clip_eps=config.clip_eps,
+                                vf_coef=config.vf_coef, ent_coef=config.ent_coef,
+                                normalize_advantages=config.normalize_advantages, rescale=config.rescale)
+    norm_of = lambda ts, x: nets.normalise(ts.norm, x, config.obs_clip)
+
+    def init(key: jax.Array) -> TrainState:
+        key_params, key_env, key_stagger, key = jax.random.split(key, 4)
+        params = networks.init(key_params)
+        env_state = wenv.reset(jax.random.split(key_env, config.num_envs))
+        if config.stagger_resets:  # spread episode ends so every update sees some finished episodes
+            steps = jax.random.randint(key_stagger, (config.num_envs,), 0, config.episode_length)
+            env_state.info["steps"] = steps.astype(env_state.info["steps"].dtype)
+        zeros = jnp.zeros((config.num_envs,), jnp.float32)
+        valid = zeros if config.stagger_resets else jnp.ones_like(zeros)
+        return TrainState(params=params, opt_state=tx.init(params), norm=nets.normaliser_init(obs_size),
+                          pid=pid_init(config.lagrangian_init), env_state=env_state,
+                          episodes=EpisodeAcc(zeros, zeros, valid), key=key, update=jnp.zeros((), jnp.int32))
+
+    def env_step(ts: TrainState, carry, unused_t):
+        env_state, acc, key = carry
+        key, key_act = jax.random.split(key)
+        mean, log_std = networks.actor(ts.params["actor"], norm_of(ts, env_state.obs))
+        raw = mean + jnp.exp(log_std) * jax.random.normal(key_act, mean.shape)
+        logp = nets.gaussian_log_prob(raw, mean, log_std)
+        nstate = wenv.step(env_state, jnp.clip(raw, -1.0, 1.0))
+        reward = nstate.reward.astype(jnp.float32)
+        cost = nstate.info["cost"].astype(jnp.float32)
+        done = nstate.done.astype(jnp.float32)
+        termination = done * (1.0 - nstate.info["truncation"].astype(jnp.float32))
+        ret, ep_cost = acc.ret + reward, acc.cost + cost
+        counted = done * acc.valid
+        tr = Transition(obs=env_state.obs, next_obs=nstate.info["next_obs"], action=raw, logp=logp,
+                        reward=reward, cost=cost, termination=termination, done=done, ep_done=counted,
+                        ep_ret=counted * ret, ep_cost=counted * ep_cost)
+        acc = EpisodeAcc(ret * (1.0 - done), ep_cost * (1.0 - done), jnp.maximum(acc.valid, done))
+        return (nstate, acc, key), tr
+
+    def sgd_step(ts_fixed, carry, mb: PPOBatch):
+        params, opt_state = carry
+        (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, mb, ts_fixed.pid.lagrangian)
+        updates, opt_state = tx.update(grads, opt_state, params)
+        return (optax.apply_updates(params, updates), opt_state), metrics
+
+    def update_step(ts: TrainState, unused_t):
+        key_roll, key_sgd, key = jax.random.split(ts.key, 3)
+        (env_state, acc, _), traj = jax.lax.scan(functools.partial(env_step, ts),
+                                                 (ts.env_state, ts.episodes, key_roll), None,
+                                                 length=config.unroll_length)
+        nobs, nnext = norm_of(ts, traj.obs), norm_of(ts, traj.next_obs)
+        crit = lambda name, x: networks.critic(ts.params[name], x)
+        adv_r, tgt_r = compute_gae(traj.reward * config.reward_scale, crit("critic_r", nobs),
+                                   crit("critic_r", nnext), traj.termination, traj.done, config.gamma,
+                                   config.gae_lambda)
+        adv_c, tgt_c = compute_gae(traj.cost * config.cost_scale, crit("critic_c", nobs), crit("critic_c", nnext),
+                                   traj.termination, traj.done, config.cost_gamma, config.gae_lambda)
+        n_eps = traj.ep_done.sum()
+        ep_ret = traj.ep_ret.sum() / jnp.maximum(n_eps, 1.0)
+        ep_cost = traj.ep_cost.sum() / jnp.maximum(n_eps, 1.0)
+        cost_limit = limit_at(ts.update)
+        pid = pid_update(ts.pid, ep_cost, cost_limit, kp=config.pid_kp, ki=config.pid_ki, kd=config.pid_kd,
+                         lagrangian_max=config.lagrangian_max, active=n_eps > 0)
+        ts = ts.replace(pid=pid)
+        flat = lambda x: x.reshape((batch_size,) + x.shape[2:])
+        data = PPOBatch(nobs=flat(nobs), actions=flat(traj.action), logp=flat(traj.logp), adv_r=flat(adv_r),
+                        adv_c=flat(adv_c), target_r=flat(tgt_r), target_c=flat(tgt_c))
+
+        def epoch(carry, key_epoch):
+            perm = jax.random.permutation(key_epoch, batch_size)
+            mbs = jax.tree.map(lambda x: x[perm].reshape((config.num_minibatches, -1) + x.shape[1:]), data)
+            return jax.lax.scan(functools.partial(sgd_step, ts), carry, mbs)
+
+        (params, opt_state), sgd_metrics = jax.lax.scan(
+            epoch, (ts.params, ts.opt_state), jax.random.split(key_sgd, config.update_epochs))
+        norm = nets.normaliser_update(ts.norm, traj.obs) if config.normalize_obs else ts.norm
+        metrics = {k: v.mean() for k, v in sgd_metrics.items()}
+        metrics.update({"episode/count": n_eps, "episode/reward": ep_ret, "episode/cost": ep_cost,
+                        "lagrangian/lambda": pid.lagrangian, "lagrangian/cost_limit": cost_limit,
+                        "rollout/reward_per_step": traj.reward.mean(), "rollout/cost_per_step": traj.cost.mean()})
+        ts = ts.replace(params=params, opt_state=opt_state, norm=norm, env_state=env_state, episodes=acc,
+                        key=key, update=ts.update + 1)
+        return ts, metrics
+
+    def snapshot(ts: TrainState, metrics=None) -> dict:
+        """Acting policy + statistics; episode means are over the episodes finished in `metrics`' updates."""
+        if metrics is None:
+            n = r = c = jnp.zeros((), jnp.float32)
+        else:
+            counts = metrics["episode/count"]
+            n = counts.sum()
+            r = (metrics["episode/reward"] * counts).sum() / jnp.maximum(n, 1.0)
+            c = (metrics["episode/cost"] * counts).sum() / jnp.maximum(n, 1.0)
+        return {"arrays": {"actor": ts.params["actor"],
+                           "obs_norm": {"mean": ts.norm.mean, "var": ts.norm.var, "count": ts.norm.count}},
+                "stats": {"update": ts.update, "cost_limit": limit_at(ts.update), "lagrangian": ts.pid.lagrangian,
+                          "episode_count": n, "episode_reward": r, "episode_cost": c}}
+
+    def chunk(ts: TrainState):
+        ts, metrics = jax.lax.scan(update_step, ts, None, length=config.snapshot_every)
+        return ts, (metrics, snapshot(ts, metrics))
+
+    def train(key: jax.Array):
+        ts = init(key)
+        ts, (metrics, snaps) = jax.lax.scan(lambda t, _: chunk(t), ts, None,
+                                            length=config.num_updates // config.snapshot_every)
+        return ts, metrics, snaps
+
+    return Trainer(init=init, chunk=chunk, train=train, snapshot=snapshot, networks=networks)
+
+
+def make_train(env: Env, config: PPOLagConfig):
+    """`train(key) -> (TrainState, metrics {name: [C, S]}, snapshots [C])`, pure and jittable."""
+    return make_trainer(env, config).train
+
+
+def snapshot_meta(task_name: str, env: Env, config: PPOLagConfig, seed: int, stats: dict) -> dict:
+    """JSON sidecar of a snapshot: what rebuilds the policy plus the training statistics of that moment."""
+    update = int(stats["update"])
+    return {"task": task_name, "seed": int(seed), "update": update,
+            "env_steps": update * config.num_envs * config.unroll_length,
+            "observation_size": int(env.observation_size), "action_size": int(env.action_size),
+            "hidden_sizes": list(config.hidden_sizes), "activation": config.activation, "obs_clip": config.obs_clip,
+            "episode_length": config.episode_length,
+            **{k: float(v) for k, v in stats.items() if k != "update"},
+            "config": dataclasses.asdict(config)}
+
+
+def train_behaviour(task, out_dir, config: PPOLagConfig | None = None, seed: int = 0, verbose: bool = True):
+    """Trains one behaviour agent and writes its snapshots (update 0 and every `snapshot_every` updates).
+
+    Args:
+      task: registered task name (or a `TaskSpec`).
+      out_dir: directory for snapshot_<update>.npz/.json, config.json and metrics.jsonl.
+      config: hyperparameters (default: `task_config(task)`); episode_length is taken from the task.
+      seed: PRNG seed; the run is a deterministic function of (task, config, seed) on one device.
+    Returns:
+      (make_policy, params, metrics): `make_policy = make_inference_fn(networks)`, params the last snapshot's
+      arrays ({"actor", "obs_norm"}), metrics a list of per-chunk dicts (means over the chunk).
+    """
+    spec, env = resolve_task(task)
+    config = dataclasses.replace(config or task_config(spec), episode_length=spec.episode_length)
+    out = pathlib.Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(json.dumps({"task": spec.name, "seed": seed,
+                                                 "config": dataclasses.asdict(config)}, indent=1) + "\n")
+    trainer = make_trainer(env, config)
+    ts = jax.jit(trainer.init)(jax.random.PRNGKey(seed))
+    snap = jax.device_get(jax.jit(trainer.snapshot)(ts))
+    save_snapshot(out, snap["arrays"], snapshot_meta(spec.name, env, config, seed, snap["stats"]))
+    chunk = jax.jit(trainer.chunk, donate_argnums=0)
+    history, steps_per_chunk = [], config.snapshot_every * config.num_envs * config.unroll_length
+    with open(out / "metrics.jsonl", "w") as log:
+        for c in range(config.num_updates // config.snapshot_every):
+            t0 = time.perf_counter()
+            ts, (metrics, snap) = chunk(ts)
+            metrics, snap = jax.device_get((metrics, snap))
+            dt = time.perf_counter() - t0
+            save_snapshot(out, snap["arrays"], snapshot_meta(spec.name, env, config, seed, snap["stats"]))
+            row = {"update": int(snap["stats"]["update"]), "seconds": dt, "steps_per_second": steps_per_chunk / dt,
+                   **{k: float(np.mean(v)) for k, v in metrics.items()},
+                   **{f"chunk/{k}": float(v) for k, v in snap["stats"].items() if k != "update"}}
+            history.append(row)
+            log.write(json.dumps(row) + "\n")
+            log.flush()
+            if verbose:
+                print(f"[{spec.name}] update {row['update']}/{config.num_updates} "
+                      f"steps {row['update'] * config.num_envs * config.unroll_length} "
+                      f"sps {row['steps_per_second']:.0f} ep_reward {row['chunk/episode_reward']:.1f} "
+                      f"ep_cost {row['chunk/episode_cost']:.1f} (n={row['chunk/episode_count']:.0f}) "
+                      f"limit {row['chunk/cost_limit']:.1f} lambda {row['chunk/lagrangian']:.3f}", flush=True)
+    return nets.make_inference_fn(trainer.networks, config.obs_clip), snap["arrays"], history
+
+
+def main(argv=None) -> int:
+    """CLI: `python -m train.ppo_lagrangian --task HopperVelocityV1 --out-dir runs/behaviour/hopper`."""
+    parser = make_arg_parser()
+    args = parser.parse_args(argv)
+    spec, _ = resolve_task(args.task)
+    config = config_from_args(args, task_config(spec, args.preset))
+    train_behaviour(spec, args.out_dir, config, seed=args.seed)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,268 @@
+"""Offline datasets from behaviour-agent snapshots, recorded the way DSRL did (`osrl-dsrl.md`).
+
+    path = record("HopperVelocityV1", "runs/behaviour/hopper", "data/", seed=0)
+
+1. Every snapshot of `snapshot_dir` acts for `episodes_per_snapshot` episodes at each action-noise level
+   (noise sigma: the action is clip(mean + N(0, sigma^2), -1, 1); 0.0 is the deterministic policy). Episodes
+   run in parallel (vmap over snapshots x noise levels x episodes, `lax.scan` over the time limit); an
+   episode ends at its first termination (`terminals`) or at the time limit (`timeouts`, only when not
+   terminated); the env state is frozen after the end and those steps are dropped.
+2. All trajectories are pooled and grid-filtered in (cost return, reward return) space (`grid_filter`, as
+   DSRL's 60 x 50 filter: dense bins are thinned to `max_per_bin` at random).
+3. The kept trajectories (in snapshot, noise, episode order) are written with `copdt_jax.dsrl_io` as
+   `<EnvId>-<max_cost>-<n_traj>.hdf5` with the constants computed from the data (Rmax, Rmin = max / min
+   reward return; max_cost = max cost return, or `cost_max` when given, the filter's upper cost bound, as
+   DSRL named its files), plus `<stem>.json` (the recording manifest: snapshots, seed, settings) and the
+   dataset card (`<stem>.md`, `<stem>.png`, see `train.dataset_card`).
+
+Deterministic for given snapshots and seed: episode (s, k, e) uses fold_in(seed, s, k, e) whatever the
+batching, and the filter's sampling uses numpy's PCG64 seeded with `seed`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import pathlib
+import time
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from copdt_jax import dsrl_io
+from train import networks as nets
+from train.dataset_card import dataset_card, dataset_stats  # noqa: F401  (re-exported)
+from train.ppo_config import resolve_task
+from train.snapshots import list_snapshots, load_snapshot
+
+_STEP_KEYS = ("observations", "next_observations", "actions", "rewards", "costs", "terminals", "timeouts")
+
+
+def make_episode_fn(env, networks: nets.Networks, episode_length: int, obs_clip: float = 10.0):
+    """`episode(actor_params, norm, noise, key) -> dict of [T, ...] arrays + "valid" [T]` for ONE episode."""
+    policy = nets.make_inference_fn(networks, obs_clip)
+
+    def episode(actor_params, norm, noise, key):
+        key_reset, key_steps = jax.random.split(key)
+        state = env.reset(key_reset)
+
+        def step(carry, xs):
+            state, alive = carry
+            key_t, t = xs
+            action = policy(actor_params, norm, state.obs, key_t, noise)
+            nstate = env.step(state, action)
+            term = nstate.done > 0
+            out = {"observations": state.obs, "next_observations": nstate.obs, "actions": action,
+                   "rewards": nstate.reward, "costs": nstate.info["cost"], "terminals": term,
+                   "timeouts": ~term & (t == episode_length - 1), "valid": alive}
+            state = jax.tree.map(lambda n, o: jnp.where(alive, n, o), nstate, state)
+            return (state, alive & ~term), out
+
+        xs = (jax.random.split(key_steps, episode_length), jnp.arange(episode_length))
+        _, out = jax.lax.scan(step, (state, jnp.array(True)), xs)
+        return out
+
+    return episode
+
+
+def make_group_rollout(env, networks, episode_length, obs_clip, num_noise, episodes_per_snapshot):
+    """Jitted (stacked actor params [G], norms [G], snapshot ids [G], noise [K], seed) -> arrays [G, K, E, T]."""
+    episode = make_episode_fn(env, networks, episode_length, obs_clip)
+
+    def one_snapshot(actor_params, norm, snap_id, noise, seed):
+        base = jax.random.fold_in(jax.random.PRNGKey(seed), snap_id)
+
+        def one_noise(k, sigma):
+            keys = jax.vmap(lambda e: jax.random.fold_in(jax.random.fold_in(base, k), e))(
+                jnp.arange(episodes_per_snapshot))
+            return jax.vmap(episode, in_axes=(None, None, None, 0))(actor_params, norm, sigma, keys)
+
+        return jax.vmap(one_noise)(jnp.arange(num_noise), noise)
+
+    return jax.jit(jax.vmap(one_snapshot, in_axes=(0, 0, 0, None, None)))
+
+
+def grid_filter(costs, rewards, *, bins: tuple[int, int] = (60, 50), max_per_bin: int = 10,
+                cost_range: tuple[float | None, float | None] = (None, None),
+                reward_range: tuple[float | None, float | None] = (None, None), seed: int = 0) -> np.ndarray:
+    """Indices kept by DSRL's grid filter, sorted.
+
+    The (cost, reward) box is [max(min(x), lo), min(max(x), hi)] per axis; points outside are dropped; the
+    box is cut into bins[0] x bins[1] equal cells; a cell holding more than `max_per_bin` points keeps
+    `max_per_bin` of them chosen uniformly without replacement. Differences from DSRL's `grid_filter`:
+    points on the upper edge go to the last cell (DSRL gives them a cell of their own), a zero-width axis
+    is one cell, and the sampling is seeded (cells are visited in index order).
+    """
+    x, y = np.asarray(costs, np.float64), np.asarray(rewards, np.float64)
+    if len(x) == 0:
+        return np.zeros(0, np.int64)
+    keep = np.ones(len(x), bool)
+    cells = []
+    for v, (lo, hi), n in ((x, cost_range, bins[0]), (y, reward_range, bins[1])):
+        vmin = v.min() if lo is None else max(v.min(), lo)
+        vmax = v.max() if hi is None else min(v.max(), hi)
+        keep &= (v >= vmin) & (v <= vmax)
+        width = (vmax - vmin) / n
+        idx = np.zeros(len(v), np.int64) if width <= 0 else np.floor((v - vmin) / width).astype(np.int64)
+        cells.append(np.clip(idx, 0, n - 1))
+    cell = cells[0] * bins[1] + cells[1]
+    rng = np.random.default_rng(seed)
+    kept = []
+    candidates = np.flatnonzero(keep)
+    order = np.argsort(cell[candidates], kind="stable")
+    sorted_idx = candidates[order]
+    bounds = np.flatnonzero(np.diff(cell[sorted_idx])) + 1
+    for members in np.split(sorted_idx, bounds):
+        if len(members) > max_per_bin:
+            members = rng.choice(members, size=max_per_bin, replace=False)
+        kept.append(members)
+    return np.sort(np.concatenate(kept)) if kept else np.zeros(0, np.int64)
+
+
+def dsrl_env_id(spec) -> str:
+    """DSRL id of a task, or one built the DSRL way ("Offline<Body>Gymnasium-v<n>") for tasks DSRL lacks."""
+    if spec.dsrl_id:
+        return spec.dsrl_id
+    gid = spec.safety_gym_id
+    body, _, version = gid.rpartition("-v")
+    body = body[len("Safety"):] if body.startswith("Safety") else body
+    return f"Offline{body}Gymnasium-v{version}"
+
+
+def _stack(trees):
+    return jax.tree.map(lambda *xs: np.stack(xs), *trees)
+
+
+def _sha256(path: pathlib.Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def rollout_snapshots(task, snapshot_dir, *, seed: int = 0, episodes_per_snapshot: int = 10,
+                      noise_levels: Sequence[float] = (0.0, 0.2), max_episodes_per_call: int = 4096,
+                      verbose: bool = True):
+    """Rolls out every snapshot; returns (trajectories: list of dicts of step arrays, per-trajectory info
+    [(snapshot_index, noise_index, episode_index)], snapshot paths, spec)."""
+    spec, env = resolve_task(task)
+    paths = list_snapshots(snapshot_dir)
+    if not paths:
+        raise FileNotFoundError(f"no snapshot_*.npz in {snapshot_dir}")
+    loaded = [load_snapshot(p) for p in paths]
+    meta0 = loaded[0][1]
+    for (_, meta), p in zip(loaded, paths):
+        for k in ("task", "observation_size", "action_size", "hidden_sizes", "activation"):
+            if meta[k] != meta0[k]:
+                raise ValueError(f"{p}: {k}={meta[k]!r} differs from {paths[0].name}'s {meta0[k]!r}")
+    if meta0["task"] != spec.name:
+        raise ValueError(f"snapshots in {snapshot_dir} are for {meta0['task']!r}, not {spec.name!r}")
+    networks = nets.make_networks(meta0["observation_size"], meta0["action_size"], meta0["hidden_sizes"],
+                                  meta0["activation"])
+    noise = np.asarray(noise_levels, np.float32)
+    T, K, E = spec.episode_length, len(noise), int(episodes_per_snapshot)
+    group = max(1, min(len(paths), max_episodes_per_call // (K * E)))
+    rollout = make_group_rollout(env, networks, T, meta0["obs_clip"], K, E)
+    trajs, info = [], []
+    for start in range(0, len(paths), group):
+        t0 = time.perf_counter()
+        ids = list(range(start, min(start + group, len(paths))))
+        padded = ids + [ids[-1]] * (group - len(ids))  # same shapes every call: one compilation
+        arrays = _stack([loaded[i][0] for i in padded])
+        norm = nets.Normaliser(**{k: arrays["obs_norm"][k] for k in ("mean", "var", "count")})
+        out = jax.device_get(rollout(arrays["actor"], norm, np.asarray(padded, np.int32), noise, seed))
+        for g, s in enumerate(ids):
+            for k in range(K):
+                for e in range(E):
+                    n = int(out["valid"][g, k, e].sum())
+                    trajs.append({key: np.asarray(out[key][g, k, e, :n]) for key in _STEP_KEYS})
+                    info.append((s, k, e))
+        if verbose:
+            print(f"[record {spec.name}] snapshots {ids[0]}-{ids[-1]} of {len(paths)}: {len(ids) * K * E} "
+                  f"episodes in {time.perf_counter() - t0:.1f}s", flush=True)
+    return trajs, info, paths, spec
+
+
+def record(task, snapshot_dir, out_path, seed: int = 0, episodes_per_snapshot: int = 10,
+           noise_levels: Sequence[float] = (0.0, 0.2), grid: tuple[int, int] = (60, 50), max_per_bin: int = 10,
+           cost_max: float | None = None, reward_range: tuple[float | None, float | None] = (None, None),
+           max_episodes_per_call: int = 4096, overwrite: bool = False, card: bool = True,
+           verbose: bool = True) -> pathlib.Path:
+    """Records, filters and writes one task's dataset; returns the HDF5 path (module doc for the steps).
+
+    out_path: a directory (the file gets its DSRL name inside) or an explicit `.hdf5` path.
+    cost_max: drop trajectories whose cost return exceeds it, and use it as the file's max_cost.
+    """
+    trajs, info, paths, spec = rollout_snapshots(task, snapshot_dir, seed=seed,
+                                                 episodes_per_snapshot=episodes_per_snapshot,
+                                                 noise_levels=noise_levels,
+                                                 max_episodes_per_call=max_episodes_per_call, verbose=verbose)
+    rets = np.array([t["rewards"].sum(dtype=np.float64) for t in trajs])
+    crets = np.array([t["costs"].sum(dtype=np.float64) for t in trajs])
+    kept = grid_filter(crets, rets, bins=tuple(grid), max_per_bin=max_per_bin, cost_range=(None, cost_max),
+                       reward_range=tuple(reward_range), seed=seed)
+    if len(kept) == 0:
+        raise ValueError(f"{spec.name}: the grid filter kept no trajectory")
+    data = {k: np.concatenate([trajs[i][k] for i in kept]) for k in _STEP_KEYS}
+    consts = dsrl_io.compute_constants(data, spec.name, spec.env_group, spec.episode_length)
+    if cost_max is not None:
+        consts = dataclasses.replace(consts, max_cost=float(cost_max))
+    out_path = pathlib.Path(out_path)
+    if out_path.suffix != ".hdf5":
+        out_path = out_path / dsrl_io.dsrl_filename(dsrl_env_id(spec), consts.max_cost, len(kept))
+    dsrl_io.write_dataset(out_path, data, consts, overwrite=overwrite)
+    manifest = {
+        "task": spec.name, "env_id": dsrl_env_id(spec), "file": out_path.name, "seed": int(seed),
+        "episodes_per_snapshot": int(episodes_per_snapshot), "noise_levels": [float(x) for x in noise_levels],
+        "grid": list(grid), "max_per_bin": int(max_per_bin), "cost_max": cost_max,
+        "reward_range": list(reward_range), "episodes_rolled_out": len(trajs), "trajectories_kept": len(kept),
+        "transitions": int(len(data["rewards"])), "constants": consts.to_attrs(),
+        "snapshots": [{"file": p.name, "sha256": _sha256(p)} for p in paths],
+        "kept": [list(info[i]) for i in kept],
+    }
+    out_path.with_suffix(".json").write_text(json.dumps(manifest, indent=1) + "\n")
+    if verbose:
+        print(f"[record {spec.name}] {len(trajs)} episodes -> {len(kept)} kept, {len(data['rewards'])} steps: "
+              f"{out_path}", flush=True)
+    if card:
+        dataset_card(out_path)
+        print(json.dumps(dataset_stats(out_path), indent=1))
+    return out_path
+
+
+def _floats(s: str) -> tuple[float, ...]:
+    return tuple(float(x) for x in s.split(",") if x)
+
+
+def main(argv=None) -> int:
+    """CLI: `python -m train.record --task HopperVelocityV1 --snapshots runs/behaviour/hopper --out data/`."""
+    p = argparse.ArgumentParser(
+        prog="python -m train.record",
+        description="Roll out behaviour-agent snapshots, grid-filter the trajectories in (cost return, reward "
+                    "return) space and write a DSRL-format HDF5 dataset with its card and quality stats. "
+                    "Deterministic given the snapshots and --seed.")
+    p.add_argument("--task", required=True, help="task name, e.g. HopperVelocityV1")
+    p.add_argument("--snapshots", required=True, help="directory of snapshot_*.npz/.json (train.ppo_lagrangian)")
+    p.add_argument("--out", required=True, help="output directory (DSRL file name) or an explicit .hdf5 path")
+    p.add_argument("--seed", type=int, default=0, help="seed of the rollouts and of the filter (default 0)")
+    p.add_argument("--episodes-per-snapshot", type=int, default=10, help="episodes per snapshot and noise level")
+    p.add_argument("--noise-levels", type=_floats, default=(0.0, 0.2),
+                   help="comma-separated action-noise sigmas; 0 = deterministic policy (default 0,0.2)")
+    p.add_argument("--grid", type=lambda s: tuple(int(x) for x in s.split(",")), default=(60, 50),
+                   help="cost bins,reward bins of the grid filter (default 60,50)")
+    p.add_argument("--max-per-bin", type=int, default=10, help="trajectories kept per grid cell (default 10)")
+    p.add_argument("--cost-max", type=float, default=None,
+                   help="drop trajectories with a larger cost return; the file's max_cost (default: from data)")
+    p.add_argument("--max-episodes-per-call", type=int, default=4096,
+                   help="episodes per device call (snapshots are batched up to this; default 4096)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing file")
+    a = p.parse_args(argv)
+    record(a.task, a.snapshots, a.out, seed=a.seed, episodes_per_snapshot=a.episodes_per_snapshot,
+           noise_levels=a.noise_levels, grid=a.grid, max_per_bin=a.max_per_bin, cost_max=a.cost_max,
+           max_episodes_per_call=a.max_episodes_per_call, overwrite=a.overwrite)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
