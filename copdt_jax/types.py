@@ -66,7 +66,8 @@ class TaskBatch:
 
     task [M] (int32 task index), env [M] (int32 environment index of each task),
     reward_scale [M] (multiplier applied to RTG tokens of that task), plus the per-stage payload,
-    each leaf with leading axes [M, B] (prompts: [M, B, L, ...] or [M, P, L, ...]).
+    each leaf with leading axes [M, B] (prompts: [M, B, L, ...] or [M, P, L, ...]). Once p_e is frozen
+    (CPRTG + DT stage) the prompt encodings of all trajectories are computed once and batches carry `z`.
     """
 
     task: jax.Array
@@ -75,3 +76,4 @@ class TaskBatch:
     transitions: Transitions | None = None
     windows: Windows | None = None
     prompts: Prompts | None = None
+    z: jax.Array | None = None  # precomputed prompt encodings [M, B, z_dim] (p_e frozen); overrides prompts
