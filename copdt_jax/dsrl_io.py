@@ -332,7 +332,7 @@ def write_dataset(path: PathLike, data: Mapping[str, np.ndarray], constants: Tas
     try:
         with h5py.File(tmp, "w") as f:
             for k in KEYS:
-                f.create_dataset(k, data=clean[k], compression=compression)
+                f.create_dataset(k, data=clean[k], compression=compression, shuffle=compression is not None)
             for k, v in constants.to_attrs().items():
                 f.attrs[k] = v
         os.chmod(tmp, 0o644)
