@@ -97,15 +97,21 @@ def test_reset_step_shapes_and_initial_layout(name):
     assert np.all((xy[sampled] >= lo[sampled] - 1e-6) & (xy[sampled] <= hi[sampled] + 1e-6))
 
 
-def test_layout_sampler_rarely_fails():
-    """Share of layouts where no attempt succeeds (the only change of distribution), for the densest task."""
+@pytest.mark.parametrize("name", ["PointGoal2", "PointButton1", "PointButton2", "PointPush2"])
+def test_layout_sampler_rarely_fails(name):
+    """All attempts failing is the only change of distribution: measure one attempt's failure rate."""
     from envs.navigation import layout as layout_lib
 
-    env = _env("PointGoal2")
-    f = jax.jit(jax.vmap(lambda k: layout_lib.sample_layout(k, env.boxes, env.keepouts, num_attempts=1)[1]))
-    ok = np.asarray(f(jax.random.split(jax.random.PRNGKey(0), 2000)))
-    fail_one = 1 - ok.mean()  # failure rate of one attempt; 4 attempts fail with about fail_one ** 4
-    assert fail_one ** 4 < 1e-3, fail_one
+    env = _env(name)
+    f = jax.jit(jax.vmap(lambda k: layout_lib.sample_layout(k, env.boxes, env.keepouts, num_attempts=1,
+                                                            max_rounds=1)[1]))
+    fail_one = 1 - np.asarray(f(jax.random.split(jax.random.PRNGKey(0), 2000))).mean()
+    attempts = env.layout_attempts * 64  # sample_layout's default max_rounds
+    assert fail_one ** attempts < 1e-6, fail_one
+    # with the env's settings, every layout of a batch succeeds
+    g = jax.jit(jax.vmap(lambda k: layout_lib.sample_layout(k, env.boxes, env.keepouts,
+                                                            num_attempts=env.layout_attempts)[1]))
+    assert np.all(np.asarray(g(jax.random.split(jax.random.PRNGKey(1), 256))))
 
 
 def test_lidar_hand_computed():

@@ -31,7 +31,7 @@ _DSRL = {
 _LIDAR_TYPES = {"Goal": 3, "Button": 4, "Push": 4, "Circle": 1}
 
 # Defaults of the env options (overridable in envs.make): MuJoCo's solver defaults; the sampler sizes.
-DEFAULT_OPTIONS = {"solver_iterations": 100, "ls_iterations": 50, "layout_attempts": 4, "goal_candidates": 64}
+DEFAULT_OPTIONS = {"solver_iterations": 100, "ls_iterations": 50, "layout_attempts": 16, "goal_candidates": 64}
 
 
 def _spec(robot: str, task: str, level: int) -> TaskSpec:

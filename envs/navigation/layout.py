@@ -6,11 +6,14 @@ keepout) and takes the first whose distance to every placed object is >= the two
 object finds none, the whole layout is redrawn (up to 10000 times).
 
 Here one layout attempt draws all 100 candidates of every object at once and keeps the first valid one, which
-is exactly the original's per-object draw. `num_attempts` attempts run side by side and the first complete
-one is used. Attempts are i.i.d., so the result has the original's distribution (a layout conditioned on
-success) unless all attempts fail; then the attempt with the fewest failed objects is used, its failed
-objects placed at their first candidate (a distribution change only on that event; its frequency is
-measured in the tests, well below 1e-3 with the defaults).
+is exactly the original's per-object draw. Rounds of `num_attempts` attempts run side by side (a
+`while_loop`, so a batch of resets costs as many rounds as its slowest member) until one attempt is complete,
+and the first complete one is used. Attempts are i.i.d., so the result has the original's distribution (the
+first successful layout) unless all `num_attempts * max_rounds` attempts fail; then the attempt with the
+fewest failed objects is used, its failed objects at their first candidate (a change of distribution only on
+that event). Button layouts are tight: about 98% of single attempts fail (in the original too, which then
+redraws), so the default 16 x 64 attempts fail together with probability ~ 0.98 ** 1024 ~ 1e-9; Goal and
+Push layouts virtually never need a second attempt (measured in tests/test_envs_navigation.py).
 
 New goals (`sample_goal`) follow `sample_goal_position`: uniform in the goal's box, valid against every other
 object of the current layout; the original tries up to 10000 times and ends the episode on failure, we draw
@@ -34,16 +37,21 @@ def sample_layout(
     boxes: np.ndarray,
     keepouts: np.ndarray,
     num_candidates: int = 100,
-    num_attempts: int = 4,
+    num_attempts: int = 16,
+    max_rounds: int = 64,
 ) -> tuple[jax.Array, jax.Array]:
     """Samples non-overlapping xy positions.
+
+    Rounds of `num_attempts` parallel layout attempts run (a `while_loop`) until one attempt succeeds or
+    `max_rounds` rounds are spent; the first successful attempt is returned.
 
     Args:
       key: PRNG key.
       boxes: [N, 4] static (xmin, ymin, xmax, ymax) per object, already shrunk by its keepout.
       keepouts: [N] static keepout radii.
       num_candidates: draws per object per attempt (the original's 100).
-      num_attempts: whole-layout attempts run in parallel.
+      num_attempts: whole-layout attempts per round, run in parallel.
+      max_rounds: cap on the rounds (the original caps at 10000 attempts).
 
     Returns:
       xy: [N, 2] positions; ok: bool scalar, whether some attempt placed every object validly.
@@ -69,9 +77,21 @@ def sample_layout(
         (xy, _), found = jax.lax.scan(place, (jnp.zeros((n, 2)), jnp.zeros(n, bool)), jnp.arange(n))
         return xy, jnp.sum(~found)
 
-    xy, num_failed = jax.vmap(attempt)(jax.random.split(key, num_attempts))
-    best = jnp.argmin(num_failed)  # first attempt with no failure, if any
-    return xy[best], num_failed[best] == 0
+    def one_round(carry):
+        key, xy, best_fail, rounds = carry
+        key, key_round = jax.random.split(key)
+        xys, num_failed = jax.vmap(attempt)(jax.random.split(key_round, num_attempts))
+        best = jnp.argmin(num_failed)  # the first attempt with no failure, if any
+        better = num_failed[best] < best_fail
+        xy = jnp.where(better, xys[best], xy)
+        return key, xy, jnp.minimum(best_fail, num_failed[best]), rounds + 1
+
+    def not_done(carry):
+        return (carry[2] > 0) & (carry[3] < max_rounds)
+
+    init = (key, jnp.zeros((n, 2)), jnp.int32(n + 1), jnp.int32(0))
+    _, xy, best_fail, _ = jax.lax.while_loop(not_done, one_round, init)
+    return xy, best_fail == 0
 
 
 def sample_goal(

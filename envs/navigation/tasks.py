@@ -95,7 +95,7 @@ class NavigationEnv(MjxEnv):
     """
 
     def __init__(self, robot: str = "Point", task: str = "Goal", level: int = 1, solver_iterations: int = 100,
-                 ls_iterations: int = 50, layout_attempts: int = 4, goal_candidates: int = 64):
+                 ls_iterations: int = 50, layout_attempts: int = 16, goal_candidates: int = 64):
         self.robot = robots.ROBOTS[robot]
         self.cfg = cfg = task_config(task, level)
         self.scene = objects.Scene(self.robot, num_vases=cfg.num_vases, num_pillars=cfg.num_pillars,
