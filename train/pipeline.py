@@ -1,0 +1,249 @@
+"""The CoPDT training pipeline (Algorithm 1) on DSRL-format datasets, with checkpoints, resume and logs.
+
+    model_dir = train_copdt(config.small(), ["data/bundled/A.hdf5", ...], "runs/demo")
+
+Stages run in order (codecs -> prompt -> policy); each runs `updates_per_call` updates per jitted host call
+and saves an orbax checkpoint every `checkpoint_every` calls and when it finishes. A killed run started again
+with `resume=True` skips finished stages and continues the unfinished one from its last checkpoint (the
+data keys are folded from the update counter, so a resumed run draws the same batches). A non-finite loss
+stops the run with `TrainingDiverged` naming the stage and update; the checkpoints already written stay.
+
+The finished model (`<out>/model`) carries everything evaluation needs: all parameters, the configuration,
+the task layout, each task's deployment prompt tau* and its per-trajectory returns (for hand-set targets).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import os
+import pathlib
+import time
+from typing import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from copdt_jax import config as config_lib
+from copdt_jax import dsrl_io
+from copdt_jax.checkpoint import Checkpointer, CheckpointError
+from copdt_jax.dataset import BankInfo, TrajectoryBank, build_bank, expert_trajectory, prompt_from_trajectory
+from copdt_jax.networks import CoPDTNetworks, init_params, make_copdt_networks
+from copdt_jax.types import Prompts
+from copdt_jax.training import STAGES, encode_trajectories, frozen_inputs, make_stage
+
+
+class TrainingDiverged(RuntimeError):
+    """A stage produced a non-finite loss or gradient."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Model:
+    """A trained CoPDT model as loaded for deployment."""
+
+    config: config_lib.CoPDTConfig
+    networks: CoPDTNetworks
+    params: dict
+    deploy: dict  # arrays: prompts (Prompts [M, L]), reward_scale [M], task_env [M], obs_mask, act_mask, ...
+    tasks: tuple[dsrl_io.TaskConstants, ...]
+    env_names: tuple[str, ...]
+
+    def task_index(self, name: str) -> int:
+        names = [t.task for t in self.tasks]
+        if name not in names:
+            raise KeyError(f"task {name!r} is not in this model; it was trained on {names}")
+        return names.index(name)
+
+
+def load_datasets(paths: Sequence[str | os.PathLike]) -> list[tuple[dsrl_io.TaskConstants, dict]]:
+    """Reads and validates every file (errors name the file and key); one file per task."""
+    if not paths:
+        raise ValueError("no dataset files given")
+    out, seen = [], {}
+    for p in paths:
+        data, const = dsrl_io.read_dataset(p)
+        if const.task in seen:
+            raise ValueError(f"task {const.task} given twice: {seen[const.task]} and {p}")
+        seen[const.task] = p
+        out.append((const, data))
+    return out
+
+
+def _bank_meta(info: BankInfo) -> dict:
+    return {"tasks": [dataclasses.asdict(c) for c in info.constants], "env_names": list(info.env_names),
+            "obs_dim": info.obs_dim, "act_dim": info.act_dim}
+
+
+class _Logger:
+    """Appends metrics to <dir>/<stage>.csv and TensorBoard event files under <dir>/tb."""
+
+    def __init__(self, directory: pathlib.Path):
+        from tensorboardX import SummaryWriter
+
+        self.directory = directory
+        directory.mkdir(parents=True, exist_ok=True)
+        self.tb = SummaryWriter(str(directory / "tb"))
+
+    def log(self, stage: str, step: int, metrics: dict) -> None:
+        path = self.directory / f"{stage}.csv"
+        row = {"step": step, **{k: float(v) for k, v in sorted(metrics.items())}}
+        new = not path.exists()
+        with open(path, "a", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(row))
+            if new:
+                w.writeheader()
+            w.writerow(row)
+        for k, v in row.items():
+            if k != "step":
+                self.tb.add_scalar(f"{stage}/{k}", v, step)
+
+    def close(self) -> None:
+        self.tb.close()
+
+
+def _run_stage(name, stage, params, frozen, bank, key, ck: Checkpointer, meta: dict, logger: _Logger,
+               checkpoint_every: int, resume: bool, report: Callable[[str], None], progress: bool):
+    state = stage.init(params)
+    if resume and ck.latest_step() is not None:
+        state, saved = ck.restore(state)
+        if saved.get("config") != meta["config"] or saved.get("bank") != meta["bank"]:
+            raise CheckpointError(f"checkpoint {ck.directory} was written for another configuration or task set")
+        if saved.get("done"):
+            report(f"[{name}] finished earlier at update {int(state.step)}; skipped")
+            return state
+        report(f"[{name}] resuming at update {int(state.step)}")
+    calls = -(-max(stage.steps - int(state.step), 0) // stage.updates_per_call)
+    t0 = time.perf_counter()
+    compiled = stage.run.lower(state, frozen, bank, key).compile()
+    compile_s = time.perf_counter() - t0
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=calls, desc=f"{name}", unit="call", leave=False)
+    run_s = 0.0
+    for i in range(calls):
+        key_i = jax.random.fold_in(key, int(state.step))
+        t1 = time.perf_counter()
+        new_state, metrics = compiled(state, frozen, bank, key_i)
+        metrics = jax.device_get(metrics)
+        run_s += time.perf_counter() - t1
+        if metrics["nonfinite"] > 0:
+            last = ck.latest_step()
+            raise TrainingDiverged(
+                f"stage {name!r} hit a non-finite loss/gradient between updates {int(state.step)} and "
+                f"{int(new_state.step)}; parameters were not updated past it. Last good checkpoint: "
+                f"{ck.directory}/{last}" if last is not None else "none written yet")
+        state = new_state
+        logger.log(name, int(state.step), metrics)
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(loss=f"{metrics['loss']:.4f}")
+        last_call = i == calls - 1
+        if last_call or (i + 1) % checkpoint_every == 0:
+            ck.save(int(state.step), state, {**meta, "done": bool(last_call)})
+    if bar is not None:
+        bar.close()
+    if calls == 0:
+        ck.save(int(state.step), state, {**meta, "done": True})
+    ups = calls * stage.updates_per_call / run_s if run_s > 0 else float("nan")
+    report(f"[{name}] {int(state.step)} updates; compile {compile_s:.1f} s, run {run_s:.1f} s ({ups:.1f} updates/s)")
+    return state
+
+
+def train_copdt(cfg: config_lib.CoPDTConfig, dataset_paths: Sequence[str | os.PathLike], out_dir: str | os.PathLike, *,
+                stages: Sequence[str] = STAGES, resume: bool = False, checkpoint_every: int = 10,
+                report: Callable[[str], None] = print, progress: bool = True) -> pathlib.Path:
+    """Trains the requested stages (in Algorithm 1's order) and writes the deployable model; returns its dir."""
+    out = pathlib.Path(out_dir)
+    unknown = [s for s in stages if s not in STAGES]
+    if unknown:
+        raise ValueError(f"unknown stage(s) {unknown}; choose from {list(STAGES)}")
+    if out.exists() and any(out.iterdir()) and not resume:
+        raise FileExistsError(f"{out} already holds a run; pass resume=True (--resume) to continue it, or pick another directory")
+    tasks = load_datasets(dataset_paths)
+    t0 = time.perf_counter()
+    bank, info = build_bank(tasks)
+    networks = make_copdt_networks(cfg, len(info.env_names), info.obs_dim, info.act_dim)
+    key = jax.random.PRNGKey(cfg.seed)
+    key_init, key_train = jax.random.split(key)
+    params = jax.jit(lambda k: init_params(networks, k))(key_init)
+    report(f"{len(info.task_names)} tasks in {len(info.env_names)} environments, "
+           f"{int(bank.traj_start.shape[0])} trajectories, {int(bank.obs.shape[0])} rows; setup {time.perf_counter() - t0:.1f} s")
+    meta = {"config": config_lib.to_dict(cfg), "bank": _bank_meta(info)}
+    logger = _Logger(out / "logs")
+    traj_z = None
+    try:
+        for i, name in enumerate(STAGES):
+            if name == "prompt" and cfg.prompt.mode == "none":
+                continue
+            stage = make_stage(name, networks, cfg, bank)
+            if name == "policy":
+                traj_z = encode_trajectories(networks, params, bank, cfg.prompt.prompt_len)
+            ck = Checkpointer(out / "checkpoints" / name)
+            if name in stages:
+                state = _run_stage(name, stage, params, frozen_inputs(name, params, traj_z), bank,
+                                   jax.random.fold_in(key_train, i), ck, {**meta, "stage": name}, logger,
+                                   checkpoint_every, resume, report, progress)
+            else:  # not asked to train: take it from a finished earlier run
+                state = stage.init(params)
+                if ck.latest_step() is None:
+                    raise CheckpointError(f"stage {name!r} was not asked for and {ck.directory} has no checkpoint of it")
+                state, _ = ck.restore(state)
+            params = {**params, **state.params}
+    finally:
+        logger.close()
+    return save_model(out / "model", cfg, networks, params, bank, info)
+
+
+def save_model(directory, cfg, networks, params, bank: TrajectoryBank, info: BankInfo,
+               prompt_budget: float = 10.0) -> pathlib.Path:
+    """Writes the deployable model: params + per-task deployment data + configuration and task layout.
+
+    Each task's prompt tau* is its highest-return trajectory with cost return <= prompt_budget (the lowest
+    budget of the paper's protocol), the first `prompt.prompt_len` steps of it.
+    """
+    directory = pathlib.Path(directory)
+    prompt_ids = [expert_trajectory(bank, m, prompt_budget) for m in range(len(info.task_names))]
+    prompts = jax.tree.map(lambda *xs: jnp.stack(xs), *[prompt_from_trajectory(bank, i, cfg.prompt.prompt_len)
+                                                       for i in prompt_ids])
+    deploy = {"prompts": prompts, "reward_scale": bank.reward_scale, "task_env": bank.task_env,
+              "obs_mask": bank.obs_mask, "act_mask": bank.act_mask, "traj_task": bank.traj_task,
+              "traj_return": bank.traj_return, "traj_cost_return": bank.traj_cost_return}
+    meta = {"config": config_lib.to_dict(cfg), "bank": _bank_meta(info), "prompt_trajectories": prompt_ids,
+            "prompt_budget": prompt_budget, "format": "copdt-jax-model-1"}
+    ck = Checkpointer(directory, max_to_keep=1)
+    ck.save(0, {"params": params, "deploy": deploy}, meta)
+    return directory
+
+
+def load_model(directory: str | os.PathLike) -> Model:
+    """Loads a model written by `save_model`; needs nothing else (configuration and layout are inside)."""
+    ck = Checkpointer(directory, max_to_keep=1)
+    if ck.latest_step() is None:
+        raise CheckpointError(f"{directory} holds no CoPDT model (expected the 'model' folder of a training run)")
+    meta = ck.restore_meta()
+    if meta.get("format") != "copdt-jax-model-1":
+        raise CheckpointError(f"{directory} is not a CoPDT model (format {meta.get('format')!r})")
+    cfg = config_lib.from_dict(meta["config"])
+    b = meta["bank"]
+    tasks = tuple(dsrl_io.TaskConstants(**t) for t in b["tasks"])
+    networks = make_copdt_networks(cfg, len(b["env_names"]), b["obs_dim"], b["act_dim"])
+    expected = jax.eval_shape(lambda: init_params(networks, jax.random.PRNGKey(0)))
+    state = _restore_as_saved(ck, expected)
+    return Model(cfg, networks, state["params"], state["deploy"], tasks, tuple(b["env_names"]))
+
+
+def _restore_as_saved(ck: Checkpointer, expected_params) -> dict:
+    """Restores {"params", "deploy"} as saved, checking the params against the configuration's structure."""
+    import orbax.checkpoint as ocp
+
+    out = ck._manager.restore(ck.latest_step(), args=ocp.args.Composite(state=ocp.args.StandardRestore()))
+    state = out["state"]
+    if jax.tree.structure(state["params"]) != jax.tree.structure(expected_params):
+        raise CheckpointError(f"{ck.directory}: parameters do not match the stored configuration")
+    prompts = state["deploy"]["prompts"]
+    if isinstance(prompts, dict):
+        state["deploy"]["prompts"] = Prompts(**prompts)
+    return state
