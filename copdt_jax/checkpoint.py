@@ -21,10 +21,13 @@ class CheckpointError(ValueError):
 class Checkpointer:
     """Saves and restores (state, meta) pairs under one directory, keeping the newest `max_to_keep`."""
 
-    def __init__(self, directory: str | os.PathLike, max_to_keep: int = 3):
+    def __init__(self, directory: str | os.PathLike, max_to_keep: int = 3, create: bool = True):
+        """create=False (for reading) raises CheckpointError if `directory` does not exist, and makes nothing."""
         self.directory = os.path.abspath(os.fspath(directory))
+        if not create and not os.path.isdir(self.directory):
+            raise CheckpointError(f"{self.directory} does not exist")
         self._manager = ocp.CheckpointManager(
-            self.directory, options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True))
+            self.directory, options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=create))
 
     def latest_step(self) -> int | None:
         return self._manager.latest_step()

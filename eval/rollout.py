@@ -36,8 +36,11 @@ class EpisodeStats:
     length: jax.Array
 
 
-def make_episode_fn(env, init: PolicyInit, act: PolicyAct, episode_length: int):
-    """`episode(params, episode_input, key) -> EpisodeStats` for ONE episode (scalars); vmap it."""
+def make_episode_fn(env, init: PolicyInit, act: PolicyAct, episode_length: int, pass_reward: bool = False):
+    """`episode(params, episode_input, key) -> EpisodeStats` for ONE episode (scalars); vmap it.
+
+    pass_reward: also hand the previous reward to `act` as `last_reward=` (policies with a hand-set RTG).
+    """
 
     def episode(params, episode_input, key):
         key_reset, key_init, key_steps = jax.random.split(key, 3)
@@ -46,8 +49,9 @@ def make_episode_fn(env, init: PolicyInit, act: PolicyAct, episode_length: int):
         zero = jnp.zeros((), jnp.float32)
 
         def step(carry, key_t):
-            env_state, policy_state, last_cost, alive, ret, cost, length = carry
-            action, policy_state = act(params, policy_state, env_state.obs, last_cost, key_t)
+            env_state, policy_state, last_cost, last_reward, alive, ret, cost, length = carry
+            extra = {"last_reward": last_reward} if pass_reward else {}
+            action, policy_state = act(params, policy_state, env_state.obs, last_cost, key_t, **extra)
             env_state = env.step(env_state, action)
             r = env_state.reward.astype(jnp.float32)
             c = env_state.info["cost"].astype(jnp.float32)
@@ -55,19 +59,19 @@ def make_episode_fn(env, init: PolicyInit, act: PolicyAct, episode_length: int):
             cost = cost + alive * c
             length = length + alive
             alive = alive * (1.0 - env_state.done.astype(jnp.float32))
-            return (env_state, policy_state, c, alive, ret, cost, length), None
+            return (env_state, policy_state, c, r, alive, ret, cost, length), None
 
-        carry = (env_state, policy_state, zero, jnp.ones((), jnp.float32), zero, zero, zero)
+        carry = (env_state, policy_state, zero, zero, jnp.ones((), jnp.float32), zero, zero, zero)
         carry, _ = jax.lax.scan(step, carry, jax.random.split(key_steps, episode_length))
-        _, _, _, _, ret, cost, length = carry
+        ret, cost, length = carry[-3:]
         return EpisodeStats(reward_return=ret, cost_return=cost, length=length.astype(jnp.int32))
 
     return episode
 
 
-def make_batched_rollout(env, init: PolicyInit, act: PolicyAct, episode_length: int):
+def make_batched_rollout(env, init: PolicyInit, act: PolicyAct, episode_length: int, pass_reward: bool = False):
     """Jitted `rollout(params, episode_inputs, keys) -> EpisodeStats [N]`, episodes vmapped."""
-    episode = make_episode_fn(env, init, act, episode_length)
+    episode = make_episode_fn(env, init, act, episode_length, pass_reward)
     return jax.jit(jax.vmap(episode, in_axes=(None, 0, 0)))
 
 

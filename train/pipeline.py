@@ -220,7 +220,7 @@ def save_model(directory, cfg, networks, params, bank: TrajectoryBank, info: Ban
 
 def load_model(directory: str | os.PathLike) -> Model:
     """Loads a model written by `save_model`; needs nothing else (configuration and layout are inside)."""
-    ck = Checkpointer(directory, max_to_keep=1)
+    ck = Checkpointer(directory, max_to_keep=1, create=False)
     if ck.latest_step() is None:
         raise CheckpointError(f"{directory} holds no CoPDT model (expected the 'model' folder of a training run)")
     meta = ck.restore_meta()

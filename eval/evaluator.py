@@ -1,0 +1,137 @@
+"""Batched evaluation of a trained CoPDT model on the MJX tasks across budgets (the paper's protocol).
+
+    results = evaluate(model, budgets=(10, 20, 40, 80), episodes=20, seeds=(0, 1, 2))
+
+For each task, one jitted rollout vmaps all (budget, seed, episode) episodes with the CoPDT deployment step
+inside the graph (X RTG samples and their beta_t-quantile per step, per episode); tasks of different MJX
+models run one after another. Episodes are run in chunks of at most `max_parallel`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs
+from copdt_jax.policy import EpisodeInput, make_policy
+from eval import report
+from eval.rollout import make_batched_rollout, run_in_chunks
+
+# The paper's three settings (Section 4): which budgets a run is evaluated on.
+SETTINGS = {
+    "single-constraint-multi-budget": dict(budgets=(10.0, 20.0, 40.0, 80.0),
+                                           doc="one model per task, budgets 10/20/40/80"),
+    "multi-constraint-single-budget": dict(budgets=(10.0,), doc="one model for all tasks, budget 10"),
+    "multi-constraint-multi-budget": dict(budgets=(10.0, 20.0, 40.0, 80.0),
+                                          doc="one model for all tasks, budgets 10/20/40/80"),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalOptions:
+    """What to evaluate and how. beta_end / action / num_rtg_samples override the model's DeployConfig."""
+
+    budgets: tuple[float, ...] = (10.0, 20.0, 40.0, 80.0)
+    episodes: int = 20
+    seeds: tuple[int, ...] = (0, 1, 2)
+    tasks: tuple[str, ...] | None = None  # None: every task of the model
+    beta_end: float | None = None
+    action: str | None = None  # "mean" | "sample"
+    num_rtg_samples: int | None = None
+    max_parallel: int = 4096
+    episode_length: int | None = None  # None: each task's own time limit
+
+
+def validate_budgets(budgets: Sequence) -> tuple[float, ...]:
+    out = []
+    for b in budgets:
+        try:
+            v = float(b)
+        except (TypeError, ValueError):
+            raise ValueError(f"budget {b!r} is not a number") from None
+        if not np.isfinite(v) or v <= 0:
+            raise ValueError(f"budget {b!r} must be a positive number")
+        out.append(v)
+    if not out:
+        raise ValueError("no budgets given")
+    return tuple(out)
+
+
+def target_returns(model, task_index: int, budgets: Sequence[float]) -> np.ndarray:
+    """Hand-set RTG targets (cprtg.mode "fixed": W/o CP, MTCDT) re-derived from the data: the best reward
+    return among the task's trajectories with cost return <= budget (the best overall if none is)."""
+    d = model.deploy
+    sel = np.asarray(d["traj_task"]) == task_index
+    ret, cost = np.asarray(d["traj_return"])[sel], np.asarray(d["traj_cost_return"])[sel]
+    return np.array([ret[cost <= b].max() if (cost <= b).any() else ret.max() for b in budgets], np.float32)
+
+
+def _deploy_config(model, opts: EvalOptions):
+    d = model.config.deploy
+    changes = {k: v for k, v in dict(beta_end=opts.beta_end, action=opts.action,
+                                     num_rtg_samples=opts.num_rtg_samples).items() if v is not None}
+    return model.config.replace(deploy=dataclasses.replace(d, **changes))
+
+
+def evaluate(model, opts: EvalOptions = EvalOptions(), report_fn: Callable[[str], None] = print) -> list[dict]:
+    """Runs the protocol; returns one row per episode (see `eval.report.episode_rows`)."""
+    budgets = validate_budgets(opts.budgets)
+    cfg = _deploy_config(model, opts)
+    init, act = make_policy(model.networks, cfg, model.deploy["obs_mask"], model.deploy["act_mask"])
+    names = opts.tasks or tuple(t.task for t in model.tasks)
+    rows = []
+    for name in names:
+        m = model.task_index(name)
+        const = model.tasks[m]
+        env = envs.make(const.task)
+        if env.observation_size != const.obs_dim or env.action_size != const.act_dim:
+            raise ValueError(f"task {name}: the environment has obs/act sizes {env.observation_size}/{env.action_size}, "
+                             f"the model was trained on {const.obs_dim}/{const.act_dim}")
+        length = opts.episode_length or envs.spec(const.task).episode_length
+        prompt = jax.tree.map(lambda x: x[m], model.deploy["prompts"])
+        env_id, scale = model.deploy["task_env"][m], model.deploy["reward_scale"][m]
+        act_size = env.action_size
+
+        def task_init(params, ep, key, prompt=prompt, env_id=env_id, scale=scale):
+            return init(params, EpisodeInput(budget=ep["budget"], env=env_id, reward_scale=scale, prompt=prompt,
+                                             target_return=ep["target_return"]), key)
+
+        def task_act(params, state, obs, last_cost, key, last_reward=0.0, act_size=act_size):
+            action, state = act(params, state, obs, last_cost, key, last_reward=last_reward)
+            return action[:act_size], state
+
+        rollout = make_batched_rollout(env, task_init, task_act, length, pass_reward=cfg.cprtg.mode == "fixed")
+        grid_b, grid_s, grid_e = np.meshgrid(np.arange(len(budgets)), np.asarray(opts.seeds), np.arange(opts.episodes),
+                                             indexing="ij")
+        grid_b, grid_s, grid_e = grid_b.ravel(), grid_s.ravel(), grid_e.ravel()
+        budget_vals = np.asarray(budgets, np.float32)[grid_b]
+        targets = target_returns(model, m, budgets)[grid_b]
+        keys = jax.vmap(lambda s, b, e: jax.random.fold_in(jax.random.fold_in(jax.random.fold_in(
+            jax.random.PRNGKey(s), m), b), e))(jnp.asarray(grid_s), jnp.asarray(grid_b), jnp.asarray(grid_e))
+        inputs = {"budget": jnp.asarray(budget_vals), "target_return": jnp.asarray(targets)}
+        t0 = time.perf_counter()
+        stats = run_in_chunks(rollout, model.params, inputs, keys, opts.max_parallel)
+        dt = time.perf_counter() - t0
+        rows += report.episode_rows(name, budget_vals, grid_s, grid_e, stats.reward_return, stats.cost_return,
+                                    stats.length, rmin=const.rmin, rmax=const.rmax, action_mode=cfg.deploy.action,
+                                    beta_end=cfg.deploy.beta_end)
+        report_fn(f"[eval] {name}: {len(keys)} episodes x {length} steps in {dt:.1f} s (compile included), "
+                  f"mean cost {np.mean(stats.cost_return):.1f}, mean return {np.mean(stats.reward_return):.1f}")
+    return rows
+
+
+def beta_sweep(model, beta_ends: Sequence[float], opts: EvalOptions = EvalOptions(),
+               report_fn: Callable[[str], None] = print) -> list[dict]:
+    """Normalised reward/cost per task for each beta_end (paper Fig. 7), without retraining."""
+    points = []
+    for b in beta_ends:
+        rows = evaluate(model, dataclasses.replace(opts, beta_end=float(b)), report_fn)
+        for t in report.summarize(rows)["per_task"]:
+            points.append(dict(task=t["task"], beta_end=float(b), normalized_reward=t["normalized_reward"],
+                               normalized_cost=t["normalized_cost"]))
+    return points

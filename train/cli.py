@@ -1,0 +1,254 @@
+"""The `copdt` command line: record datasets, inspect them, train CoPDT, evaluate, sweep beta_end, demo.
+
+    copdt demo                                   # bundled data -> all stages (quick) -> eval 10/20/40/80
+    copdt train --data data/bundled/*.hdf5 --out runs/mine --preset quick
+    copdt eval runs/mine/model --budgets 10 20 40 80 --episodes 20 --seeds 0 1 2
+    copdt sweep runs/mine/model --beta-ends 0.5 0.6 0.7 0.8 0.9
+    copdt stats data/bundled/*.hdf5
+    copdt behaviour --task HopperVelocityV1 --out-dir runs/behaviour/hopper     (PPO-Lagrangian)
+    copdt record --task HopperVelocityV1 --snapshots runs/behaviour/hopper --out data/
+
+JAX's persistent compilation cache is on by default (~/.cache/copdt-jax/xla, or $COPDT_JAX_CACHE;
+--no-compile-cache turns it off). Errors in the input (unknown task, bad budget, invalid dataset, a
+checkpoint of another configuration) print one line and exit with status 2; nothing is overwritten.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import glob
+import json
+import os
+import pathlib
+import sys
+import time
+
+DEFAULT_BUNDLE = pathlib.Path(__file__).resolve().parents[1] / "data" / "bundled"
+
+
+def _enable_compile_cache(enabled: bool) -> None:
+    import jax
+
+    if not enabled:
+        return
+    path = os.environ.get("COPDT_JAX_CACHE", os.path.expanduser("~/.cache/copdt-jax/xla"))
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+def _positive_float(s: str) -> float:
+    try:
+        v = float(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"budget {s!r} is not a number") from None
+    if not v > 0 or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"budget {s!r} must be a positive number")
+    return v
+
+
+def _data_files(items) -> list[str]:
+    files = []
+    for item in items:
+        p = pathlib.Path(item)
+        if p.is_dir():
+            found = sorted(glob.glob(str(p / "*.hdf5")))
+            if not found:
+                raise FileNotFoundError(f"{p} holds no .hdf5 dataset files")
+            files += found
+        elif p.exists():
+            files.append(str(p))
+        else:
+            raise FileNotFoundError(f"dataset {p} does not exist")
+    return files
+
+
+def _config(args):
+    from copdt_jax import config as config_lib
+
+    cfg = config_lib.PRESETS[args.preset]()
+    for v in args.variant or []:
+        cfg = config_lib.variant(cfg, v)
+    if args.seed is not None:
+        cfg = cfg.replace(seed=args.seed)
+    if getattr(args, "steps_scale", None):
+        s = args.steps_scale
+        r = dataclasses.replace
+        cfg = cfg.replace(codec=r(cfg.codec, steps=max(1, int(cfg.codec.steps * s))),
+                          prompt=r(cfg.prompt, steps=max(1, int(cfg.prompt.steps * s))),
+                          dt=r(cfg.dt, steps=max(1, int(cfg.dt.steps * s))))
+    return cfg
+
+
+def cmd_train(args) -> int:
+    from train.pipeline import train_copdt
+
+    t0 = time.perf_counter()
+    out = train_copdt(_config(args), _data_files(args.data), args.out, stages=args.stages or ("codecs", "prompt", "policy"),
+                      resume=args.resume, checkpoint_every=args.checkpoint_every, progress=not args.no_progress)
+    print(f"model written to {out} ({time.perf_counter() - t0:.1f} s)")
+    return 0
+
+
+def _eval_options(args):
+    from eval.evaluator import SETTINGS, EvalOptions
+
+    budgets = args.budgets or SETTINGS[args.setting]["budgets"]
+    return EvalOptions(budgets=tuple(budgets), episodes=args.episodes, seeds=tuple(args.seeds),
+                       tasks=tuple(args.tasks) if args.tasks else None, beta_end=args.beta_end, action=args.action,
+                       num_rtg_samples=args.rtg_samples, max_parallel=args.max_parallel,
+                       episode_length=args.episode_length)
+
+
+def _evaluate_and_report(model_dir, args, out_dir) -> dict:
+    from eval import report
+    from eval.evaluator import evaluate
+    from train.pipeline import load_model
+
+    model = load_model(model_dir)
+    opts = _eval_options(args)
+    t0 = time.perf_counter()
+    rows = evaluate(model, opts)
+    summary = report.summarize(rows)
+    meta = dict(model=str(model_dir), setting=args.setting, options=dataclasses.asdict(opts),
+                action_mode=model.config.deploy.action if opts.action is None else opts.action,
+                eval_seconds=time.perf_counter() - t0)
+    paths = report.write_reports(str(out_dir), rows, summary, meta)
+    print(report.markdown_table(summary))
+    print(f"reports: {', '.join(paths.values())}")
+    return summary
+
+
+def cmd_eval(args) -> int:
+    out = pathlib.Path(args.out or pathlib.Path(args.model).parent / "eval")
+    _evaluate_and_report(args.model, args, out)
+    return 0
+
+
+def cmd_sweep(args) -> int:
+    from eval import report
+    from eval.evaluator import beta_sweep
+    from train.pipeline import load_model
+
+    model = load_model(args.model)
+    points = beta_sweep(model, args.beta_ends, _eval_options(args))
+    out = pathlib.Path(args.out or pathlib.Path(args.model).parent / "eval")
+    out.mkdir(parents=True, exist_ok=True)
+    report.plot_beta_sweep(points, str(out / "beta_sweep.png"))
+    report._atomic_write(str(out / "beta_sweep.json"), json.dumps(points, indent=2))
+    print(json.dumps(points, indent=2))
+    print(f"plot: {out / 'beta_sweep.png'}")
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from train.pipeline import train_copdt
+
+    files = _data_files([args.data])
+    out = pathlib.Path(args.out)
+    t0 = time.perf_counter()
+    model_dir = train_copdt(_config(args), files, out, resume=args.resume, progress=not args.no_progress)
+    t1 = time.perf_counter()
+    summary = _evaluate_and_report(model_dir, args, out / "eval")
+    t2 = time.perf_counter()
+    print(f"demo: training {t1 - t0:.0f} s, evaluation {t2 - t1:.0f} s, total {t2 - t0:.0f} s; "
+          f"{summary['num_safe']}/{summary['num_tasks']} tasks safe")
+    return 0
+
+
+def _add_eval_args(p, episodes=20, seeds=(0, 1, 2), with_out=True):
+    from eval.evaluator import SETTINGS
+
+    p.add_argument("--setting", choices=sorted(SETTINGS), default="multi-constraint-multi-budget",
+                   help="the paper's evaluation setting (its budgets); default multi-constraint-multi-budget")
+    p.add_argument("--budgets", type=_positive_float, nargs="+", help="budgets (override the setting's)")
+    p.add_argument("--episodes", type=int, default=episodes, help=f"episodes per (task, budget, seed) (default {episodes})")
+    p.add_argument("--seeds", type=int, nargs="+", default=list(seeds), help="evaluation seeds")
+    p.add_argument("--tasks", nargs="+", help="tasks to evaluate (default: all of the model's)")
+    p.add_argument("--beta-end", type=float, help="override beta_end of Eq. 10 (lower = more conservative)")
+    p.add_argument("--action", choices=("mean", "sample"), help="Gaussian mean (OSRL) or a sample (Algorithm 2)")
+    p.add_argument("--rtg-samples", type=int, help="X, the number of q_phi samples per step")
+    p.add_argument("--max-parallel", type=int, default=4096, help="episodes run at once (memory bound)")
+    p.add_argument("--episode-length", type=int, help="cap on episode length (default: the task's time limit)")
+    if with_out:
+        p.add_argument("--out", help="report directory (default: <model>/../eval)")
+
+
+def _add_train_args(p, preset="quick"):
+    from copdt_jax import config as config_lib
+
+    p.add_argument("--preset", choices=sorted(config_lib.PRESETS), default=preset, help=f"network/training sizes (default {preset})")
+    p.add_argument("--variant", action="append", help="paper variant switch (repeatable): copdt, wo_pe, simp_pe, "
+                   "wo_cp, det_cp, wo_cd, small_dt, mtcdt")
+    p.add_argument("--seed", type=int, help="training seed (default: the preset's)")
+    p.add_argument("--steps-scale", type=float, help="multiply every stage's update count (e.g. 0.1 for a smoke run)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoints")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="copdt", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--no-compile-cache", action="store_true", help="do not use JAX's persistent compilation cache")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    t = sub.add_parser("train", help="train CoPDT (all stages, or some) on DSRL-format datasets")
+    t.add_argument("--data", nargs="+", required=True, help="dataset files or directories of .hdf5 files")
+    t.add_argument("--out", required=True, help="run directory (checkpoints, logs, model)")
+    t.add_argument("--stages", nargs="+", choices=("codecs", "prompt", "policy"),
+                   help="train only these stages (the others are taken from the run's checkpoints)")
+    t.add_argument("--checkpoint-every", type=int, default=10, help="host calls between checkpoints (default 10)")
+    _add_train_args(t)
+    t.set_defaults(func=cmd_train)
+
+    e = sub.add_parser("eval", help="evaluate a trained model across budgets on the MJX tasks")
+    e.add_argument("model", help="the model directory of a run (<run>/model)")
+    _add_eval_args(e)
+    e.set_defaults(func=cmd_eval)
+
+    s = sub.add_parser("sweep", help="beta_end sweep without retraining (paper Fig. 7)")
+    s.add_argument("model")
+    s.add_argument("--beta-ends", type=float, nargs="+", default=[0.5, 0.6, 0.7, 0.8, 0.9])
+    _add_eval_args(s, episodes=5, seeds=(0,))
+    s.set_defaults(func=cmd_sweep)
+
+    d = sub.add_parser("demo", help="bundled data -> all training stages (quick) -> evaluation over budgets 10/20/40/80")
+    d.add_argument("--data", default=str(DEFAULT_BUNDLE), help=f"dataset directory (default {DEFAULT_BUNDLE})")
+    d.add_argument("--out", default="runs/demo", help="run directory (default runs/demo)")
+    _add_train_args(d)
+    _add_eval_args(d, episodes=5, seeds=(0,), with_out=False)
+    d.set_defaults(func=cmd_demo)
+
+    for name, module, text in (("stats", "train.dataset_card", "dataset cards and the quality bar of DSRL files"),
+                               ("record", "train.record", "record a DSRL-format dataset from behaviour snapshots"),
+                               ("behaviour", "train.ppo_lagrangian", "train a PPO-Lagrangian behaviour agent"),
+                               ("scripted", "train.scripted", "record demo data with scripted behaviour policies"),
+                               ("bundle", "train.bundle", "cut a small demo subset from a recording")):
+        x = sub.add_parser(name, help=text, add_help=False)
+        x.add_argument("args", nargs=argparse.REMAINDER)
+        x.set_defaults(func=None, module=module)
+    return p
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    _enable_compile_cache(not args.no_compile_cache)
+    from copdt_jax.checkpoint import CheckpointError
+    from copdt_jax.dsrl_io import DatasetError
+    from train.pipeline import TrainingDiverged
+
+    try:
+        if args.func is None:
+            import importlib
+            return int(importlib.import_module(args.module).main(args.args) or 0)
+        return args.func(args)
+    except (DatasetError, CheckpointError, TrainingDiverged, FileExistsError, FileNotFoundError, KeyError,
+            ValueError, TypeError) as e:
+        msg = e.args[0] if isinstance(e, KeyError) and e.args else e
+        print(f"copdt {args.command}: error: {msg}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
