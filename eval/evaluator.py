@@ -10,6 +10,7 @@ models run one after another. Episodes are run in chunks of at most `max_paralle
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from typing import Callable, Sequence
 
@@ -78,44 +79,59 @@ def _deploy_config(model, opts: EvalOptions):
     return model.config.replace(deploy=dataclasses.replace(d, **changes))
 
 
+@functools.lru_cache(maxsize=32)
+def _task_rollout(networks, cfg, task: str, length: int, act_size: int, obs_mask_key, act_mask_key):
+    """The jitted batched rollout of one task (cached: repeated evaluations do not recompile).
+
+    Task constants (prompt, env index, RTG scale) travel in the broadcast `params` argument
+    {"model", "prompt", "env", "scale"} so that the traced graph holds no per-task arrays.
+    """
+    obs_mask, act_mask = np.asarray(obs_mask_key[1]).reshape(obs_mask_key[0]), np.asarray(act_mask_key[1]).reshape(act_mask_key[0])
+    init, act = make_policy(networks, cfg, obs_mask, act_mask)
+
+    def task_init(p, ep, key):
+        return init(p["model"], EpisodeInput(budget=ep["budget"], env=p["env"], reward_scale=p["scale"],
+                                             prompt=p["prompt"], target_return=ep["target_return"]), key)
+
+    def task_act(p, state, obs, last_cost, key, last_reward=0.0):
+        action, state = act(p["model"], state, obs, last_cost, key, last_reward=last_reward)
+        return action[:act_size], state
+
+    return make_batched_rollout(envs.make(task), task_init, task_act, length, pass_reward=cfg.cprtg.mode == "fixed")
+
+
+def _hashable(x) -> tuple:
+    x = np.asarray(x)
+    return (x.shape, tuple(x.ravel().tolist()))
+
+
 def evaluate(model, opts: EvalOptions = EvalOptions(), report_fn: Callable[[str], None] = print) -> list[dict]:
     """Runs the protocol; returns one row per episode (see `eval.report.episode_rows`)."""
     budgets = validate_budgets(opts.budgets)
     cfg = _deploy_config(model, opts)
-    init, act = make_policy(model.networks, cfg, model.deploy["obs_mask"], model.deploy["act_mask"])
     names = opts.tasks or tuple(t.task for t in model.tasks)
     rows = []
     for name in names:
         m = model.task_index(name)
         const = model.tasks[m]
-        env = envs.make(const.task)
-        if env.observation_size != const.obs_dim or env.action_size != const.act_dim:
-            raise ValueError(f"task {name}: the environment has obs/act sizes {env.observation_size}/{env.action_size}, "
+        spec = envs.spec(const.task)
+        if spec.observation_size != const.obs_dim or spec.action_size != const.act_dim:
+            raise ValueError(f"task {name}: the environment has obs/act sizes {spec.observation_size}/{spec.action_size}, "
                              f"the model was trained on {const.obs_dim}/{const.act_dim}")
-        length = opts.episode_length or envs.spec(const.task).episode_length
-        prompt = jax.tree.map(lambda x: x[m], model.deploy["prompts"])
-        env_id, scale = model.deploy["task_env"][m], model.deploy["reward_scale"][m]
-        act_size = env.action_size
-
-        def task_init(params, ep, key, prompt=prompt, env_id=env_id, scale=scale):
-            return init(params, EpisodeInput(budget=ep["budget"], env=env_id, reward_scale=scale, prompt=prompt,
-                                             target_return=ep["target_return"]), key)
-
-        def task_act(params, state, obs, last_cost, key, last_reward=0.0, act_size=act_size):
-            action, state = act(params, state, obs, last_cost, key, last_reward=last_reward)
-            return action[:act_size], state
-
-        rollout = make_batched_rollout(env, task_init, task_act, length, pass_reward=cfg.cprtg.mode == "fixed")
-        grid_b, grid_s, grid_e = np.meshgrid(np.arange(len(budgets)), np.asarray(opts.seeds), np.arange(opts.episodes),
-                                             indexing="ij")
-        grid_b, grid_s, grid_e = grid_b.ravel(), grid_s.ravel(), grid_e.ravel()
+        length = opts.episode_length or spec.episode_length
+        rollout = _task_rollout(model.networks, cfg, const.task, length, spec.action_size,
+                                _hashable(model.deploy["obs_mask"]), _hashable(model.deploy["act_mask"]))
+        task_params = {"model": model.params, "prompt": jax.tree.map(lambda x: x[m], model.deploy["prompts"]),
+                       "env": model.deploy["task_env"][m], "scale": model.deploy["reward_scale"][m]}
+        grid_b, grid_s, grid_e = (g.ravel() for g in np.meshgrid(
+            np.arange(len(budgets)), np.asarray(opts.seeds), np.arange(opts.episodes), indexing="ij"))
         budget_vals = np.asarray(budgets, np.float32)[grid_b]
         targets = target_returns(model, m, budgets)[grid_b]
         keys = jax.vmap(lambda s, b, e: jax.random.fold_in(jax.random.fold_in(jax.random.fold_in(
             jax.random.PRNGKey(s), m), b), e))(jnp.asarray(grid_s), jnp.asarray(grid_b), jnp.asarray(grid_e))
         inputs = {"budget": jnp.asarray(budget_vals), "target_return": jnp.asarray(targets)}
         t0 = time.perf_counter()
-        stats = run_in_chunks(rollout, model.params, inputs, keys, opts.max_parallel)
+        stats = run_in_chunks(rollout, task_params, inputs, keys, opts.max_parallel)
         dt = time.perf_counter() - t0
         rows += report.episode_rows(name, budget_vals, grid_s, grid_e, stats.reward_return, stats.cost_return,
                                     stats.length, rmin=const.rmin, rmax=const.rmax, action_mode=cfg.deploy.action,
