@@ -7,7 +7,7 @@ shared/tools/reference-safety-gymnasium.sh). Two checks per task:
    pose and velocity, object poses, mocaps, time, ctrl) and task variables are set into our env, which must
    give the same lidar (1e-5), kinematic sensors (velocimeter, gyro, magnetometer, rear ball: 1e-4),
    reward (1e-4) and cost (exact, allowing 1 step in 40 for contacts at the touching threshold).
-   The accelerometer depends on the contact solution and is compared loosely (see ACCEL_TOL).
+   The accelerometer depends on the contact solution: 1e-2 (see ACCEL_TOL).
 2. Episode statistics: random actions (and a goal-seeking policy for PointGoal/PointButton), short
    episodes; mean return, cost rate and goals per episode must agree within
    3 * (combined standard error) + an absolute slack (see STAT_SLACK).
@@ -36,7 +36,7 @@ RUNNER = pathlib.Path(__file__).with_name("navigation_reference_runner.py")
 NAMES = [s.name for s in TASK_SPECS]
 _FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 SNAPSHOT_STEPS = 40
-ACCEL_TOL = 0.5  # m/s^2, max abs difference of the accelerometer (contact forces: MJX vs C MuJoCo)
+ACCEL_TOL = 1e-2  # m/s^2, accelerometer max abs difference (contact forces; measured <= 3e-3, CarCircle1)
 EPISODES_REF, EPISODES_OURS, EPISODE_STEPS = 4, 16, 250
 STAT_SLACK = {"ret": 0.5, "cost_rate": 0.05, "goals": 0.75}
 
@@ -153,6 +153,7 @@ def test_same_state_same_numbers(name, tmp_path):
         np.testing.assert_allclose(reward, ref["reward"][k], atol=1e-4, err_msg=f"reward, step {k}")
         assert bool(goal_met) == bool(ref["goal_met"][k]), k
         cost_mismatch += int(float(cost) != float(ref["cost"][k]))
+    print(f"{name}: accelerometer max |diff| {accel_err:.3g}, cost mismatches {cost_mismatch}/{SNAPSHOT_STEPS}")
     assert cost_mismatch <= SNAPSHOT_STEPS // 40, cost_mismatch
     assert accel_err < ACCEL_TOL, accel_err
 

@@ -17,6 +17,11 @@ Facts from Safety-Gymnasium (`tasks/safe_navigation/*`, `bases/base_task.py`, `b
 
 Deviations from the original are listed in `robots.py`, `objects.py` and `layout.py` (MJX shape choices,
 dropped object-object contacts, fixed-iteration sampling). The agent never dies: `done` is always 0.
+
+Auto-reset: the layout, goal and distances live in `state.info`, and a new layout is drawn only by `reset`.
+Brax's AutoResetWrapper restores the first `pipeline_state` and obs but keeps the rest of `info`, so after
+its reset the physics is back at the episode's first layout while `info` still holds the last goal. Reset
+finished episodes by calling `reset` with a fresh key (or replace the whole state with a stored first state).
 """
 
 from __future__ import annotations
