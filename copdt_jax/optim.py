@@ -5,7 +5,7 @@ builds
   * `make_update(loss_fn, optimizer)`: one update `(state, frozen, batch, key) -> (state, metrics)`;
   * `make_scanned_updates(loss_fn, optimizer, sample_fn, num_updates)`: `num_updates` updates in one
     `lax.scan`, each drawing its batch on the device with `sample_fn(data, key)`.
-A non-finite loss or gradient leaves the parameters untouched (the update is skipped inside the graph) and is
+A non-finite loss, gradient or updated parameter leaves the parameters untouched (the update is skipped inside the graph) and is
 reported in `metrics["nonfinite"]`, so the host can stop with a clear error and keep the last good checkpoint.
 """
 
@@ -70,7 +70,7 @@ def make_update(loss_fn: LossFn, optimizer: optax.GradientTransformation):
         (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, frozen, batch, key)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
-        finite = jnp.isfinite(loss) & jnp.isfinite(optax.tree.norm(grads))
+        finite = jnp.isfinite(loss) & jnp.isfinite(optax.tree.norm(grads)) & jnp.isfinite(optax.tree.norm(params))
         new_state = TrainState(params=params, opt_state=opt_state, step=state.step + 1)
         new_state = _tree_where(finite, new_state, state)  # skip a non-finite update entirely
         metrics = {**metrics, "loss": loss, "grad_norm": optax.tree.norm(grads),

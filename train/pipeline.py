@@ -108,7 +108,8 @@ def _run_stage(name, stage, params, frozen, bank, key, ck: Checkpointer, meta: d
     state = stage.init(params)
     if resume and ck.latest_step() is not None:
         state, saved = ck.restore(state)
-        if saved.get("config") != meta["config"] or saved.get("bank") != meta["bank"]:
+        as_json = lambda x: json.loads(json.dumps(x))  # tuples -> lists, as stored
+        if saved.get("config") != as_json(meta["config"]) or saved.get("bank") != as_json(meta["bank"]):
             raise CheckpointError(f"checkpoint {ck.directory} was written for another configuration or task set")
         if saved.get("done"):
             report(f"[{name}] finished earlier at update {int(state.step)}; skipped")
@@ -131,10 +132,10 @@ def _run_stage(name, stage, params, frozen, bank, key, ck: Checkpointer, meta: d
         run_s += time.perf_counter() - t1
         if metrics["nonfinite"] > 0:
             last = ck.latest_step()
+            where = f"{ck.directory}/{last}" if last is not None else "none written yet for this stage"
             raise TrainingDiverged(
-                f"stage {name!r} hit a non-finite loss/gradient between updates {int(state.step)} and "
-                f"{int(new_state.step)}; parameters were not updated past it. Last good checkpoint: "
-                f"{ck.directory}/{last}" if last is not None else "none written yet")
+                f"stage {name!r} hit a non-finite loss/gradient/parameter after update {int(state.step)} "
+                f"(updates past it were skipped); last good checkpoint: {where}")
         state = new_state
         logger.log(name, int(state.step), metrics)
         if bar is not None:

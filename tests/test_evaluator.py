@@ -1,0 +1,118 @@
+"""The batched evaluator against a plain sequential Python rollout (same policy, same seeds), first-done
+masking, fresh initial states per episode, chunking, and input errors."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+from copdt_jax.dataset import build_bank
+from copdt_jax.networks import init_params, make_copdt_networks
+from copdt_jax.policy import EpisodeInput, make_policy
+from copdt_jax.synthetic import synthetic_task
+from eval import evaluator
+from eval.rollout import make_batched_rollout, run_in_chunks
+from tests.test_pipeline_policy import tiny_cfg
+from train import pipeline
+
+TASK, LENGTH = "HopperVelocityV1", 60
+
+
+@pytest.fixture(scope="module")
+def model(tmp_path_factory):
+    spec = envs.spec(TASK)
+    const, data = synthetic_task(0, TASK, spec.env_group, spec.observation_size, spec.action_size, 50, 6)
+    bank, info = build_bank([(const, data)])
+    cfg = tiny_cfg()
+    nets = make_copdt_networks(cfg, 1, info.obs_dim, info.act_dim)
+    params = init_params(nets, jax.random.PRNGKey(3))
+    # Scale the action head up so the untrained policy acts strongly and Hopper falls (terminations).
+    params["dt"]["action_out"] = jax.tree.map(lambda x: 30.0 * x, params["dt"]["action_out"])
+    d = tmp_path_factory.mktemp("model")
+    return pipeline.load_model(pipeline.save_model(d / "model", cfg, nets, params, bank, info))
+
+
+def sequential_returns(model, budgets, seeds, episodes):
+    """Plain Python loop over episodes and steps, reproducing the evaluator's key layout."""
+    env = envs.make(TASK)
+    reset, step = jax.jit(env.reset), jax.jit(env.step)
+    init, act = make_policy(model.networks, model.config, model.deploy["obs_mask"], model.deploy["act_mask"])
+    init, act = jax.jit(init), jax.jit(act)
+    prompt = jax.tree.map(lambda x: x[0], model.deploy["prompts"])
+    out = []
+    for bi, b in enumerate(budgets):
+        for s in seeds:
+            for e in range(episodes):
+                key = jax.random.fold_in(jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(s), 0), bi), e)
+                key_reset, key_init, key_steps = jax.random.split(key, 3)
+                state = reset(key_reset)
+                ep = EpisodeInput(budget=jnp.float32(b), env=model.deploy["task_env"][0],
+                                  reward_scale=model.deploy["reward_scale"][0], prompt=prompt,
+                                  target_return=jnp.float32(0.0))
+                ps = init(model.params, ep, key_init)
+                ret = cost = 0.0
+                n, last_cost = 0, jnp.float32(0.0)
+                for key_t in jax.random.split(key_steps, LENGTH):
+                    a, ps = act(model.params, ps, state.obs, last_cost, key_t)
+                    state = step(state, a[: env.action_size])
+                    ret += float(state.reward)
+                    cost += float(state.info["cost"])
+                    last_cost = state.info["cost"]
+                    n += 1
+                    if float(state.done):
+                        break
+                out.append((ret, cost, n))
+    return np.array(out)
+
+
+def test_batched_evaluator_equals_sequential_rollout(model):
+    budgets, seeds, episodes = (5.0, 20.0), (0, 1), 2
+    opts = evaluator.EvalOptions(budgets=budgets, seeds=seeds, episodes=episodes, episode_length=LENGTH, max_parallel=3)
+    rows = evaluator.evaluate(model, opts, report_fn=lambda s: None)
+    batched = np.array([(r["reward_return"], r["cost_return"], r["length"]) for r in rows])
+    ref = sequential_returns(model, budgets, seeds, episodes)
+    np.testing.assert_allclose(batched, ref, rtol=2e-4, atol=2e-4)
+    lengths = batched[:, 2]
+    assert lengths.min() < LENGTH, "expected some episodes to terminate early (first-done masking is tested)"
+    # Fresh random initial state per episode: no two episodes have identical returns.
+    assert len(np.unique(np.round(batched[:, 0], 6))) == len(batched)
+    assert {r["budget"] for r in rows} == set(budgets)
+
+
+def test_rollout_stops_at_first_done_and_chunks_are_consistent():
+    env = envs.make(TASK)
+
+    def init(params, ep, key):
+        return jnp.zeros(())
+
+    def act(params, state, obs, last_cost, key):
+        return jnp.full((env.action_size,), params), state
+
+    rollout = make_batched_rollout(env, init, act, 80)
+    keys = jax.random.split(jax.random.PRNGKey(0), 5)
+    inputs = {"x": jnp.zeros(5)}
+    whole = run_in_chunks(rollout, jnp.float32(1.0), inputs, keys, max_parallel=5)
+    chunked = run_in_chunks(rollout, jnp.float32(1.0), inputs, keys, max_parallel=2)
+    for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(chunked)):
+        np.testing.assert_allclose(a, b, rtol=1e-5)
+    assert np.all(whole.length < 80)  # full throttle topples Hopper: every episode ends early
+    # Reward accumulated only up to the first done: recompute one episode step by step.
+    state = jax.jit(env.reset)(jax.random.split(keys[0], 3)[0])
+    ret, step = 0.0, jax.jit(env.step)
+    for t in range(int(whole.length[0])):
+        state = step(state, jnp.ones(env.action_size))
+        ret += float(state.reward)
+    assert float(state.done) == 1.0
+    np.testing.assert_allclose(whole.reward_return[0], ret, rtol=1e-4)
+
+
+def test_bad_budgets_and_unknown_task(model):
+    with pytest.raises(ValueError, match="positive"):
+        evaluator.validate_budgets([10, -1])
+    with pytest.raises(ValueError, match="not a number"):
+        evaluator.validate_budgets(["ten"])
+    with pytest.raises(KeyError, match="not in this model"):
+        evaluator.evaluate(model, evaluator.EvalOptions(tasks=("PointGoal1",)), report_fn=lambda s: None)

@@ -1,0 +1,164 @@
+"""End-to-end training on small synthetic data: overfitting, resume == uninterrupted, NaN stop, model
+save -> load gives identical deployment outputs, and the deployment step under vmap equals a loop."""
+
+import dataclasses
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from copdt_jax import config as C
+from copdt_jax import dsrl_io
+from copdt_jax.checkpoint import Checkpointer
+from copdt_jax.policy import EpisodeInput, make_policy
+from copdt_jax.synthetic import synthetic_task
+from train import pipeline
+
+TASKS = [("A1", "A", 6, 2), ("A2", "A", 6, 2), ("B1", "B", 4, 3)]
+
+
+def tiny_cfg(steps=100, lr=1e-3):
+    opt = C.OptimConfig(learning_rate=lr, warmup_steps=10)
+    return C.CoPDTConfig(
+        codec=C.CodecConfig(state_dim=4, action_dim=2, hidden=(32,), steps=steps, batch_size=64, optim=opt),
+        prompt=C.PromptConfig(z_dim=4, encoder_hidden=(32,), decoder_hidden=(32,), prompt_len=30,
+                              prompts_per_task=2, steps=steps, batch_size=32, optim=opt),
+        cprtg=C.CPRTGConfig(state_head_dim=8, state_head_hidden=(16,), hidden=(32,)),
+        dt=C.DTConfig(embed_dim=32, num_layers=1, num_heads=2, context_len=5, state_head_dim=8,
+                      state_head_hidden=(16,), action_head_dim=4, action_head_hidden=(16,), action_out_hidden=(16,),
+                      max_timestep=40, steps=2 * steps, batch_size=16, optim=opt),
+        deploy=C.DeployConfig(num_rtg_samples=64),
+        updates_per_call=50)
+
+
+@pytest.fixture(scope="module")
+def data_files(tmp_path_factory):
+    d = tmp_path_factory.mktemp("data")
+    files = []
+    for i, (task, group, obs, act) in enumerate(TASKS):
+        const, data = synthetic_task(i, task, group, obs, act, 40, 24)
+        files.append(str(dsrl_io.write_dataset(d / f"{task}.hdf5", data, const)))
+    return files
+
+
+@pytest.fixture(scope="module")
+def trained(data_files, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run")
+    model_dir = pipeline.train_copdt(tiny_cfg(), data_files, out, progress=False, report=lambda s: None)
+    return out, pipeline.load_model(model_dir)
+
+
+def _log(out, stage):
+    import csv
+    return list(csv.DictReader(open(out / "logs" / f"{stage}.csv")))
+
+
+def test_losses_fall_and_logs_written(trained):
+    out, model = trained
+    for stage, key in (("codecs", "codec_loss"), ("prompt", "prompt_loss"), ("policy", "nll")):
+        rows = _log(out, stage)
+        first, last = float(rows[0][key]), float(rows[-1][key])
+        assert last < first, (stage, first, last)
+    # The DT's action NLL on this data falls well below the initial value (Eq. 12 overfits small data).
+    assert float(_log(out, "policy")[-1]["nll"]) < float(_log(out, "policy")[0]["nll"]) - 0.5
+    assert any(f.startswith("events.out.tfevents") for f in os.listdir(out / "logs" / "tb"))
+    assert [t.task for t in model.tasks] == ["A1", "A2", "B1"]
+
+
+def _episode(model, task):
+    m = model.task_index(task)
+    return EpisodeInput(budget=jnp.float32(10.0), env=model.deploy["task_env"][m],
+                        reward_scale=model.deploy["reward_scale"][m],
+                        prompt=jax.tree.map(lambda x: x[m], model.deploy["prompts"]), target_return=jnp.float32(30.0))
+
+
+def _rollout_actions(model, params, ep, keys, obs_seq, costs):
+    init, act = make_policy(model.networks, model.config, model.deploy["obs_mask"], model.deploy["act_mask"])
+    act = jax.jit(act)
+    state = jax.jit(init)(params, ep, keys[0])
+    out = []
+    for t in range(obs_seq.shape[0]):
+        a, state = act(params, state, obs_seq[t], costs[t], keys[t])
+        out.append(np.asarray(a))
+    return np.stack(out), state
+
+
+def test_act_under_vmap_equals_python_loop(trained):
+    _, model = trained
+    init, act = make_policy(model.networks, model.config, model.deploy["obs_mask"], model.deploy["act_mask"])
+    n, t_len = 3, 7
+    rng = np.random.default_rng(0)
+    obs = jnp.asarray(rng.normal(size=(n, t_len, 6)), jnp.float32)
+    costs = jnp.asarray(rng.integers(0, 2, size=(n, t_len)), jnp.float32)
+    keys = jax.random.split(jax.random.PRNGKey(0), n * t_len).reshape(n, t_len, -1)
+    eps = [_episode(model, t) for t in ("A1", "A2", "A1")]
+    batched_eps = jax.tree.map(lambda *x: jnp.stack(x), *eps)
+    states = jax.vmap(init, in_axes=(None, 0, 0))(model.params, batched_eps, keys[:, 0])
+    vact = jax.jit(jax.vmap(act, in_axes=(None, 0, 0, 0, 0)))
+    batched = []
+    for t in range(t_len):
+        a, states = vact(model.params, states, obs[:, t], costs[:, t], keys[:, t])
+        batched.append(np.asarray(a))
+    batched = np.stack(batched, 1)
+    for i in range(n):
+        loop, _ = _rollout_actions(model, model.params, eps[i], keys[i], obs[i], costs[i])
+        np.testing.assert_allclose(batched[i], loop, rtol=1e-5, atol=1e-6)
+    assert np.all(np.abs(batched) <= 1.0)
+    # CTG bookkeeping: C_t = budget - sum of the earlier steps' costs (`last_cost` at step t is c_{t-1};
+    # the one passed at t = 0 is ignored).
+    np.testing.assert_allclose(np.asarray(states.cost_to_go), 10.0 - np.asarray(costs[:, 1:].sum(1)))
+
+
+def test_model_save_restore_gives_identical_actions(trained, tmp_path):
+    out, model = trained
+    again = pipeline.load_model(out / "model")
+    ep = _episode(model, "B1")
+    keys = jax.random.split(jax.random.PRNGKey(1), 5)
+    obs = jnp.asarray(np.random.default_rng(1).normal(size=(5, 4)), jnp.float32)
+    a1, _ = _rollout_actions(model, model.params, ep, keys, obs, jnp.zeros(5))
+    a2, _ = _rollout_actions(again, again.params, _episode(again, "B1"), keys, obs, jnp.zeros(5))
+    np.testing.assert_array_equal(a1, a2)
+    # B1 has 3 real action columns out of 3; A-tasks' padded 3rd action column must stay exactly 0.
+    a3, _ = _rollout_actions(model, model.params, _episode(model, "A1"), keys, jnp.zeros((5, 6)), jnp.zeros(5))
+    assert np.all(a3[:, 2] == 0.0)
+
+
+def test_resume_equals_uninterrupted(data_files, tmp_path, monkeypatch):
+    cfg = tiny_cfg(steps=100)
+    ref_dir = pipeline.train_copdt(cfg, data_files, tmp_path / "ref", progress=False, report=lambda s: None)
+    ref = pipeline.load_model(ref_dir)
+
+    calls = {"n": 0}
+    real_log = pipeline._Logger.log
+
+    def crashing_log(self, stage, step, metrics):
+        real_log(self, stage, step, metrics)
+        if stage == "policy":
+            calls["n"] += 1
+            if calls["n"] == 2:
+                raise KeyboardInterrupt("simulated kill")
+
+    monkeypatch.setattr(pipeline._Logger, "log", crashing_log)
+    with pytest.raises(KeyboardInterrupt):
+        pipeline.train_copdt(cfg, data_files, tmp_path / "run", progress=False, report=lambda s: None,
+                             checkpoint_every=1)
+    monkeypatch.setattr(pipeline._Logger, "log", real_log)
+    assert Checkpointer(tmp_path / "run" / "checkpoints" / "policy").latest_step() == 50
+    with pytest.raises(FileExistsError, match="resume"):
+        pipeline.train_copdt(cfg, data_files, tmp_path / "run", progress=False, report=lambda s: None)
+    resumed = pipeline.load_model(pipeline.train_copdt(cfg, data_files, tmp_path / "run", resume=True,
+                                                       progress=False, report=lambda s: None))
+    for a, b in zip(jax.tree.leaves(ref.params), jax.tree.leaves(resumed.params)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)
+
+
+def test_nonfinite_loss_stops_with_clear_error(data_files, tmp_path):
+    cfg = tiny_cfg(steps=100)
+    cfg = cfg.replace(prompt=dataclasses.replace(cfg.prompt, optim=C.OptimConfig(learning_rate=float("nan"))))
+    with pytest.raises(pipeline.TrainingDiverged, match="prompt"):
+        pipeline.train_copdt(cfg, data_files, tmp_path / "run", progress=False, report=lambda s: None)
+    # The finished codec stage's checkpoint is intact and no model was written.
+    assert Checkpointer(tmp_path / "run" / "checkpoints" / "codecs").latest_step() == 100
+    assert not (tmp_path / "run" / "model").exists()
