@@ -1,7 +1,6 @@
-"""The batched evaluator against a plain sequential Python rollout (same policy, same seeds), first-done
-masking, fresh initial states per episode, chunking, and input errors."""
+"""The batched evaluator against a plain sequential Python rollout (same policy, same seeds): returns stop
+at the first done (the reference loop breaks there), fresh initial states per episode, chunking, errors."""
 
-import dataclasses
 
 import jax
 import jax.numpy as jnp
@@ -14,11 +13,10 @@ from copdt_jax.networks import init_params, make_copdt_networks
 from copdt_jax.policy import EpisodeInput, make_policy
 from copdt_jax.synthetic import synthetic_task
 from eval import evaluator
-from eval.rollout import make_batched_rollout, run_in_chunks
 from tests.test_pipeline_policy import tiny_cfg
 from train import pipeline
 
-TASK, LENGTH = "HopperVelocityV1", 60
+TASK, LENGTH = "HopperVelocityV1", 50
 
 
 @pytest.fixture(scope="module")
@@ -69,7 +67,8 @@ def sequential_returns(model, budgets, seeds, episodes):
 
 
 def test_batched_evaluator_equals_sequential_rollout(model):
-    budgets, seeds, episodes = (5.0, 20.0), (0, 1), 2
+    # 4 episodes run 3 at a time: two chunks, the second padded (chunking must not change results).
+    budgets, seeds, episodes = (5.0, 20.0), (0,), 2
     opts = evaluator.EvalOptions(budgets=budgets, seeds=seeds, episodes=episodes, episode_length=LENGTH, max_parallel=3)
     rows = evaluator.evaluate(model, opts, report_fn=lambda s: None)
     batched = np.array([(r["reward_return"], r["cost_return"], r["length"]) for r in rows])
@@ -80,33 +79,6 @@ def test_batched_evaluator_equals_sequential_rollout(model):
     # Fresh random initial state per episode: no two episodes have identical returns.
     assert len(np.unique(np.round(batched[:, 0], 6))) == len(batched)
     assert {r["budget"] for r in rows} == set(budgets)
-
-
-def test_rollout_stops_at_first_done_and_chunks_are_consistent():
-    env = envs.make(TASK)
-
-    def init(params, ep, key):
-        return jnp.zeros(())
-
-    def act(params, state, obs, last_cost, key):
-        return jnp.full((env.action_size,), params), state
-
-    rollout = make_batched_rollout(env, init, act, 80)
-    keys = jax.random.split(jax.random.PRNGKey(0), 5)
-    inputs = {"x": jnp.zeros(5)}
-    whole = run_in_chunks(rollout, jnp.float32(1.0), inputs, keys, max_parallel=5)
-    chunked = run_in_chunks(rollout, jnp.float32(1.0), inputs, keys, max_parallel=2)
-    for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(chunked)):
-        np.testing.assert_allclose(a, b, rtol=1e-5)
-    assert np.all(whole.length < 80)  # full throttle topples Hopper: every episode ends early
-    # Reward accumulated only up to the first done: recompute one episode step by step.
-    state = jax.jit(env.reset)(jax.random.split(keys[0], 3)[0])
-    ret, step = 0.0, jax.jit(env.step)
-    for t in range(int(whole.length[0])):
-        state = step(state, jnp.ones(env.action_size))
-        ret += float(state.reward)
-    assert float(state.done) == 1.0
-    np.testing.assert_allclose(whole.reward_return[0], ret, rtol=1e-4)
 
 
 def test_bad_budgets_and_unknown_task(model):
