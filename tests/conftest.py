@@ -11,3 +11,19 @@ _CACHE = pathlib.Path(os.environ.get("COPDT_JAX_CACHE", pathlib.Path(__file__).r
 jax.config.update("jax_compilation_cache_dir", str(_CACHE))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+import pytest  # noqa: E402
+
+
+def pytest_addoption(parser):
+    parser.addoption("--slow", action="store_true", default=False,
+                     help="also run the tests marked slow (every task compiled, long reference comparisons)")
+
+
+def pytest_collection_modifyitems(config, items):
+    if config.getoption("--slow") or os.environ.get("COPDT_SLOW") == "1":
+        return
+    skip = pytest.mark.skip(reason="slow: run with --slow (or COPDT_SLOW=1) for the full fidelity suite")
+    for item in items:
+        if "slow" in item.keywords:
+            item.add_marker(skip)
