@@ -40,7 +40,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import importlib.resources
 from typing import Callable
 
 import jax
@@ -49,6 +48,7 @@ import mujoco
 from mujoco import mjx
 
 from envs.base import DsrlConstants, MjxEnv, State, TaskSpec
+from envs.locomotion_models import c_capsule_frames, load_model
 
 EPISODE_LENGTH = 1000
 
@@ -131,17 +131,6 @@ HEALTHY_REWARD = 1.0  # Ant, Hopper, Walker2d
 METRIC_KEYS = ("velocity", "x_velocity", "reward_forward", "reward_ctrl", "reward_survive", "cost")
 
 
-def model_path(robot: Robot) -> str:
-    """Path of the robot's MJCF inside the installed gymnasium package."""
-    return str(importlib.resources.files("gymnasium") / "envs" / "mujoco" / "assets" / robot.xml_file)
-
-
-@functools.lru_cache(maxsize=None)
-def load_model(robot_name: str) -> mujoco.MjModel:
-    """The compiled MuJoCo model of a robot (cached; treat as read-only)."""
-    return mujoco.MjModel.from_xml_path(model_path(ROBOTS[robot_name]))
-
-
 class VelocityEnv(MjxEnv):
     """One velocity task: a Gymnasium v4 locomotion robot with a velocity-threshold cost.
 
@@ -162,17 +151,25 @@ class VelocityEnv(MjxEnv):
         allowed = ("x", "planar") if robot.planar else ("x",)
         if cost_velocity not in allowed:
             raise ValueError(f"{robot.name}: cost_velocity must be one of {allowed}, got {cost_velocity!r}")
-        mj_model = load_model(robot.name)
+        mj_model = load_model(robot.xml_file)
         super().__init__(mj_model, robot.frame_skip)
         self.robot = robot
         self.cost_threshold = float(cost_threshold)
         self.reset_noise_scale = robot.reset_noise_scale if reset_noise_scale is None else float(reset_noise_scale)
         self.terminate_when_unhealthy = bool(terminate_when_unhealthy)
         self.cost_velocity = cost_velocity
-        self._init_qpos = jnp.asarray(mj_model.qpos0, dtype=jnp.float32)
-        self._ctrl_low = jnp.asarray(mj_model.actuator_ctrlrange[:, 0], dtype=jnp.float32)
-        self._ctrl_high = jnp.asarray(mj_model.actuator_ctrlrange[:, 1], dtype=jnp.float32)
+        self._init_qpos = jnp.asarray(mj_model.qpos0)
+        self._ctrl_low = jnp.asarray(mj_model.actuator_ctrlrange[:, 0])
+        self._ctrl_high = jnp.asarray(mj_model.actuator_ctrlrange[:, 1])
         self._torso = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_BODY, "torso")
+
+    def make_data(self, qpos: jax.Array, qvel: jax.Array) -> mjx.Data:
+        with c_capsule_frames():
+            return super().make_data(qpos, qvel)
+
+    def physics_step(self, data: mjx.Data, ctrl: jax.Array, before_substep=None) -> mjx.Data:
+        with c_capsule_frames():
+            return super().physics_step(data, ctrl, before_substep)
 
     def _position(self, data: mjx.Data) -> jax.Array:
         """The position whose finite difference is the velocity, as [x, y] (y = 0 for 2-D robots)."""
@@ -231,10 +228,10 @@ class VelocityEnv(MjxEnv):
             reward_survive = jnp.zeros(())
             done = jnp.zeros(())
         else:
-            reward_survive = HEALTHY_REWARD * (healthy | self.terminate_when_unhealthy).astype(jnp.float32)
-            done = (~healthy if self.terminate_when_unhealthy else jnp.array(False)).astype(jnp.float32)
+            reward_survive = HEALTHY_REWARD * (healthy | self.terminate_when_unhealthy).astype(x_velocity.dtype)
+            done = (~healthy if self.terminate_when_unhealthy else jnp.array(False)).astype(x_velocity.dtype)
         reward = reward_forward + reward_survive + reward_ctrl
-        cost = (velocity > self.cost_threshold).astype(jnp.float32)
+        cost = (velocity > self.cost_threshold).astype(x_velocity.dtype)
 
         metrics = dict(
             velocity=velocity,
@@ -272,4 +269,4 @@ def _task_spec(robot: Robot, variant: int) -> TaskSpec:
 
 TASK_SPECS: list[TaskSpec] = [_task_spec(robot, v) for robot in ROBOTS.values() for v in (0, 1, 2)]
 
-__all__ = ["EPISODE_LENGTH", "METRIC_KEYS", "ROBOTS", "Robot", "TASK_SPECS", "VelocityEnv", "load_model", "model_path"]
+__all__ = ["EPISODE_LENGTH", "METRIC_KEYS", "ROBOTS", "Robot", "TASK_SPECS", "VelocityEnv"]

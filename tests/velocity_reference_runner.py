@@ -5,7 +5,8 @@ Run with the reference interpreter (its own venv, never the project's):
 IN.npz: env_id (str), qpos0 [E, nq], qvel0 [E, nv], actions [E, T, nu]; optional cost_threshold (overrides
 the task's `_velocity_threshold`). Each episode starts at reset(seed=e) then set_state(qpos0[e], qvel0[e]) and
 runs the actions until termination or T steps. OUT.npz: obs [E, T + 1, obs], reward / cost / terminated /
-x_velocity [E, T] (NaN after the episode ends), length [E]. Only numeric arrays; no pickle.
+x_velocity / y_velocity [E, T] (NaN after the episode ends; y_velocity 0 for the 2-D robots), length [E].
+Only numeric arrays; no pickle.
 """
 
 import sys
@@ -25,7 +26,7 @@ def main(in_path: str, out_path: str) -> None:
     n_episodes, horizon = actions.shape[:2]
     obs_size = env.observation_space.shape[0]
     obs = np.full((n_episodes, horizon + 1, obs_size), np.nan)
-    out = {k: np.full((n_episodes, horizon), np.nan) for k in ("reward", "cost", "terminated", "x_velocity")}
+    out = {k: np.full((n_episodes, horizon), np.nan) for k in ("reward", "cost", "terminated", "x_velocity", "y_velocity")}
     length = np.zeros(n_episodes, dtype=np.int64)
     for e in range(n_episodes):
         env.reset(seed=e)
@@ -36,6 +37,7 @@ def main(in_path: str, out_path: str) -> None:
             obs[e, t + 1] = o
             out["reward"][e, t], out["cost"][e, t] = r, c
             out["terminated"][e, t], out["x_velocity"][e, t] = terminated, info["x_velocity"]
+            out["y_velocity"][e, t] = info.get("y_velocity", 0.0)
             length[e] = t + 1
             if terminated or truncated:
                 break
