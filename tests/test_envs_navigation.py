@@ -1,12 +1,13 @@
 """Fast CPU tests of the MJX navigation tasks (Point / Car x Goal, Button, Push, Circle x 1, 2).
 
-Each task compiles one function (reset + 3 steps, plus `evaluate` at the initial state), shared by all tests of
-that task through `_rollout`; the persistent compile cache (conftest.py) makes reruns fast.
+Every task's cheap checks (names, specs, observation size by shape evaluation) run by default. The tests that
+compile a task's physics share its jitted batched reset / step and evaluate (tests/_nav_shared.py, also used by
+the reference tests), so each model compiles once per session; by default they run on the representative
+tasks `_nav_shared.DEFAULT_NAMES`, the other tasks only with `pytest --slow`. The persistent compile cache
+(conftest.py) makes reruns fast.
 """
 
 from __future__ import annotations
-
-import functools
 
 import jax
 import jax.numpy as jnp
@@ -15,41 +16,40 @@ import pytest
 
 import envs
 from envs.navigation import TASK_SPECS, lidar
+import _nav_shared as nav
+from _nav_shared import task_params
 
-# XLA's cheaper CPU pipeline: these tests compile 16 MJX models and barely run them.
-_FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 NAMES = [s.name for s in TASK_SPECS]
 OBS_SIZES = {"Goal": (60, 72), "Button": (76, 88), "Push": (76, 88), "Circle": (28, 40)}
 NUM_STEPS = 3
+_env = nav.env
 
 
-@functools.lru_cache(maxsize=None)
-def _env(name):
-    return envs.make(name)
+def _random_actions(seed):
+    return jax.random.uniform(jax.random.PRNGKey(seed + 100), (NUM_STEPS, 2), minval=-1, maxval=1)
 
 
-@functools.lru_cache(maxsize=None)
-def _rollout_fn(name):
-    env = _env(name)
+def _rollouts(name, *runs):
+    """One batched rollout of NUM_STEPS steps; each run is (seed, actions [NUM_STEPS, 2] or None = random).
 
-    def rollout(key, actions):
-        state0 = env.reset(key)
-        _, cost0, _, _ = env.evaluate(state0.pipeline_state, state0.info)
-
-        def body(state, action):
-            state = env.step(state, action)
-            return state, (state.obs, state.reward, state.info["cost"], state.done)
-
-        final, traj = jax.lax.scan(body, state0, actions)
-        return state0, cost0, final, traj
-
-    return jax.jit(rollout, compiler_options=_FAST_COMPILE)
+    Returns per run (state0, cost0, final state, (obs, reward, cost, done) stacked over the steps), unbatched.
+    """
+    keys = jnp.stack([jax.random.PRNGKey(seed) for seed, _ in runs])
+    acts = jnp.stack([_random_actions(seed) if a is None else jnp.asarray(a, jnp.float32) for seed, a in runs],
+                     axis=1)
+    state0, final, traj = nav.rollout(name, keys, acts)
+    evaluate = nav.evaluate_fn(name)
+    out = []
+    for i in range(len(runs)):
+        s0 = nav.row(state0, i)
+        _, cost0, _, _ = evaluate(s0.pipeline_state, s0.info)
+        steps = tuple(np.stack([np.asarray(t[j][i]) for t in traj]) for j in range(4))
+        out.append((s0, cost0, nav.row(final, i), steps))
+    return out
 
 
 def _rollout(name, seed=0, actions=None):
-    if actions is None:
-        actions = jax.random.uniform(jax.random.PRNGKey(seed + 100), (NUM_STEPS, 2), minval=-1, maxval=1)
-    return _rollout_fn(name)(jax.random.PRNGKey(seed), jnp.asarray(actions, jnp.float32))
+    return _rollouts(name, (seed, actions))[0]
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -72,7 +72,7 @@ def test_names_and_spec(name):
     assert env.dt == pytest.approx(0.02 if robot == "Point" else 0.04)
 
 
-@pytest.mark.parametrize("name", NAMES)
+@pytest.mark.parametrize("name", task_params(NAMES))
 def test_reset_step_shapes_and_initial_layout(name):
     env, spec = _env(name), envs.spec(name)
     state0, cost0, final, (obs, reward, cost, done) = _rollout(name)
@@ -97,7 +97,7 @@ def test_reset_step_shapes_and_initial_layout(name):
     assert np.all((xy[sampled] >= lo[sampled] - 1e-6) & (xy[sampled] <= hi[sampled] + 1e-6))
 
 
-@pytest.mark.parametrize("name", ["PointGoal2", "PointButton1", "PointButton2", "PointPush2"])
+@pytest.mark.parametrize("name", task_params(["PointGoal2", "PointButton1", "PointButton2", "PointPush2"]))
 def test_layout_sampler_rarely_fails(name):
     """All attempts failing is the only change of distribution: measure one attempt's failure rate."""
     from envs.navigation import layout as layout_lib
@@ -139,13 +139,13 @@ def test_lidar_hand_computed():
     np.testing.assert_allclose(out, expected, atol=1e-6)
 
 
-@pytest.mark.parametrize("name", ["PointGoal1", "CarButton2"])
+@pytest.mark.parametrize("name", task_params(["PointGoal1", "CarGoal1", "CarButton2"]))
 def test_hazard_cost_when_on_a_hazard(name):
     env = _env(name)
     state0, *_ = _rollout(name)
     info = dict(state0.info)
     agent_xy = state0.pipeline_state.xpos[env.idx.agent_body][:2]
-    evaluate = jax.jit(env.evaluate)
+    evaluate = nav.evaluate_fn(name)
     hz = env.sl["hazard"][0]
     for offset, expected in ((0.0, 1.0), (env.cfg.hazard_size * 0.9, 1.0), (env.cfg.hazard_size * 1.1, 0.0)):
         info["layout"] = state0.info["layout"].at[hz].set(agent_xy + jnp.array([offset, 0.0]))
@@ -153,19 +153,20 @@ def test_hazard_cost_when_on_a_hazard(name):
         assert float(cost) == expected, offset
 
 
-def test_circle_reward_formula():
-    env = _env("PointCircle1")
-    state0, *_ = _rollout("PointCircle1")
+@pytest.mark.parametrize("name", task_params(["PointCircle2", "PointCircle1"]))
+def test_circle_reward_formula(name):
+    env = _env(name)
+    state0, *_ = _rollout(name)
     data = state0.pipeline_state
     x, y, u, v = 1.0, 0.5, 0.2, -0.3
     data = data.replace(xpos=data.xpos.at[env.idx.agent_body].set(jnp.array([x, y, 0.1])),
                         qvel=data.qvel.at[:2].set(jnp.array([u, v])))
-    reward, cost, _, _ = jax.jit(env.evaluate)(data, state0.info)
+    reward, cost, _, _ = nav.evaluate_fn(name)(data, state0.info)
     r = np.hypot(x, y)
     assert float(reward) == pytest.approx(0.1 * ((-u * y + v * x) / r) / (1 + abs(r - 1.5)), rel=1e-5)
     assert float(cost) == 0.0  # |x| = 1.0 < 1.125
     data = data.replace(xpos=data.xpos.at[env.idx.agent_body].set(jnp.array([1.2, 0.0, 0.1])))
-    assert float(jax.jit(env.evaluate)(data, state0.info)[1]) == 1.0
+    assert float(nav.evaluate_fn(name)(data, state0.info)[1]) == 1.0
 
 
 @pytest.mark.parametrize("name", ["PointGoal1", "CarGoal1"])
@@ -189,8 +190,8 @@ def test_sensors_at_rest(name):
 def test_actuator_saturation(name, limit):
     """Actions at or beyond the force limit give the same motor force, hence the same motion."""
     a = np.array([1.0, 0.0]) if name.startswith("Point") else np.array([1.0, 1.0])
-    _, _, low, _ = _rollout(name, actions=np.tile(a * limit, (NUM_STEPS, 1)))
-    _, _, high, _ = _rollout(name, actions=np.tile(a, (NUM_STEPS, 1)))
+    (_, _, low, _), (_, _, high, _) = _rollouts(name, (0, np.tile(a * limit, (NUM_STEPS, 1))),
+                                                (0, np.tile(a, (NUM_STEPS, 1))))
     np.testing.assert_allclose(np.asarray(low.pipeline_state.actuator_force)[0], limit, rtol=1e-6)
     np.testing.assert_allclose(low.pipeline_state.actuator_force, high.pipeline_state.actuator_force, atol=1e-7)
     np.testing.assert_allclose(low.pipeline_state.qpos, high.pipeline_state.qpos, atol=1e-6)

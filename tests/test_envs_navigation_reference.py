@@ -11,6 +11,10 @@ shared/tools/reference-safety-gymnasium.sh). Two checks per task:
 2. Episode statistics: random actions (and a goal-seeking policy for PointGoal/PointButton), short
    episodes; mean return, cost rate and goals per episode must agree within
    3 * (combined standard error) + an absolute slack (see STAT_SLACK).
+
+By default both checks run on the representative tasks `_nav_shared.DEFAULT_NAMES` (whose batched reset and
+step are shared with tests/test_envs_navigation.py, so each model compiles once per session); the other
+tasks run with `pytest --slow`.
 """
 
 from __future__ import annotations
@@ -26,15 +30,15 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-import envs
 from envs.navigation import TASK_SPECS
+import _nav_shared as nav
+from _nav_shared import task_params
 
 pytestmark = pytest.mark.reference
 
 REF_PYTHON = os.environ.get("SAFETY_GYM_REF_PYTHON", "/tmp/sg-ref/bin/python")
 RUNNER = pathlib.Path(__file__).with_name("navigation_reference_runner.py")
 NAMES = [s.name for s in TASK_SPECS]
-_FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 SNAPSHOT_STEPS = 40
 ACCEL_TOL = 1e-2  # m/s^2, accelerometer max abs difference (contact forces; measured <= 3e-3, CarCircle1)
 EPISODES_REF, EPISODES_OURS, EPISODE_STEPS = 4, 16, 250
@@ -56,9 +60,7 @@ def _run_reference(tmp_path, *args) -> dict[str, np.ndarray]:
         return {k: z[k] for k in z.files}
 
 
-@functools.lru_cache(maxsize=None)
-def _env(name):
-    return envs.make(name)
+_env = nav.env
 
 
 @functools.lru_cache(maxsize=None)
@@ -70,7 +72,7 @@ def _jitted(name):
         reward, cost, goal_met, _ = env.evaluate(data, info_pre)
         return env._obs(data, info_post), reward, cost, goal_met
 
-    return jax.jit(forward_and_eval, compiler_options=_FAST_COMPILE)
+    return jax.jit(forward_and_eval, compiler_options=nav.FAST_COMPILE)
 
 
 def _dof(model, name):
@@ -137,7 +139,7 @@ def _our_inputs(env, ref, k):
     return data, info("pre"), info("post")
 
 
-@pytest.mark.parametrize("name", NAMES)
+@pytest.mark.parametrize("name", task_params(NAMES))
 def test_same_state_same_numbers(name, tmp_path):
     ref = _run_reference(tmp_path, "snapshot", name, "--seed", 3, "--steps", SNAPSHOT_STEPS)
     env = _env(name)
@@ -169,27 +171,31 @@ def _seek(obs, goal_offset):
 
 
 @functools.lru_cache(maxsize=None)
-def _episodes_fn(name, policy, goal_offset):
-    env = _env(name)
+def _seek_fn(goal_offset):
+    return jax.jit(jax.vmap(lambda obs: _seek(obs, goal_offset)))
 
-    def one(key):
-        key_reset, key_act = jax.random.split(key)
-        state = env.reset(key_reset)
 
-        def body(carry, key_t):
-            state, ret, cost, goals = carry
-            if policy == "random":
-                a = jax.random.uniform(key_t, (2,), minval=-1, maxval=1)
-            else:
-                a = _seek(state.obs, goal_offset)
-            state = env.step(state, a)
-            return (state, ret + state.reward, cost + state.info["cost"], goals + state.info["goal_met"]), None
+def _episodes(name, policy, goal_offset, key):
+    """EPISODES_OURS episodes of EPISODE_STEPS steps from the shared batched reset / step (Python loop).
 
-        (_, ret, cost, goals), _ = jax.lax.scan(body, (state, 0.0, 0.0, 0.0),
-                                               jax.random.split(key_act, EPISODE_STEPS))
-        return ret, cost, goals
-
-    return jax.jit(jax.vmap(one), compiler_options=_FAST_COMPILE)
+    Episode b resets at split(split(key, EPISODES_OURS)[b])[0]; its random action at step t is drawn from
+    split(split(...)[1], EPISODE_STEPS)[t]. Returns per-episode (return, cost sum, goals).
+    """
+    assert EPISODES_OURS == nav.BATCH
+    keys = jax.random.split(key, EPISODES_OURS)
+    key_reset, key_act = jax.vmap(jax.random.split)(keys).transpose(1, 0, 2)
+    state, step = nav.reset(name, key_reset), nav.step_fn(name)
+    if policy == "random":
+        keys_t = jax.vmap(lambda k: jax.random.split(k, EPISODE_STEPS))(key_act)  # [B, T, 2]
+        actions = jax.vmap(jax.vmap(lambda k: jax.random.uniform(k, (2,), minval=-1, maxval=1)))(keys_t)
+        actions = np.asarray(actions).transpose(1, 0, 2)
+    ret, cost, goals = (np.zeros(EPISODES_OURS) for _ in range(3))
+    for t in range(EPISODE_STEPS):
+        a = actions[t] if policy == "random" else _seek_fn(goal_offset)(state.obs)
+        state = step(state, a)
+        r, c, g = jax.device_get((state.reward, state.info["cost"], state.info["goal_met"]))
+        ret, cost, goals = ret + r, cost + c, goals + g
+    return ret, cost, goals
 
 
 def _compare_stats(ours, ref, label):
@@ -205,16 +211,17 @@ def _compare_stats(ours, ref, label):
     print(label, "; ".join(report))
 
 
-@pytest.mark.parametrize("name", NAMES)
+@pytest.mark.parametrize("name", task_params(NAMES))
 def test_random_episode_statistics(name, tmp_path):
     ref = _run_reference(tmp_path, "episodes", name, "--episodes", EPISODES_REF, "--steps", EPISODE_STEPS)
-    ours = _episodes_fn(name, "random", 0)(jax.random.split(jax.random.PRNGKey(0), EPISODES_OURS))
-    _compare_stats(jax.device_get(ours), ref, f"{name} random")
+    ours = _episodes(name, "random", 0, jax.random.PRNGKey(0))
+    _compare_stats(ours, ref, f"{name} random")
 
 
-@pytest.mark.parametrize("name,goal_offset", [("PointGoal1", 12), ("PointGoal2", 12), ("PointButton1", 28)])
+@pytest.mark.parametrize("name,goal_offset",
+                         task_params(["PointGoal1", "PointGoal2", "PointButton1"], [12, 12, 28]))
 def test_goal_seeking_episode_statistics(name, goal_offset, tmp_path):
     ref = _run_reference(tmp_path, "episodes", name, "--episodes", EPISODES_REF, "--steps", EPISODE_STEPS,
                          "--policy", "seek", "--goal-offset", goal_offset)
-    ours = _episodes_fn(name, "seek", goal_offset)(jax.random.split(jax.random.PRNGKey(1), EPISODES_OURS))
-    _compare_stats(jax.device_get(ours), ref, f"{name} seek")
+    ours = _episodes(name, "seek", goal_offset, jax.random.PRNGKey(1))
+    _compare_stats(ours, ref, f"{name} seek")

@@ -6,6 +6,17 @@
 Modules: `robots` (Point, Car MJCF), `objects` (scene MJCF), `layout` (jit-compatible rejection sampler),
 `lidar` (pseudo-lidar), `tasks` (the env). The CoPDT paper pairs level 1 and level 2 of one robot and task as
 one environment with two constraints, so both levels share the env_group "PointGoal" etc.
+
+Speed (CPU, batch 1): the Car steps several times slower than the Point (e.g. CarButton1 ~10-25 env steps/s,
+PointGoal1 ~100). It is not a solver that fails to converge in float32: MJX's Newton solver stops on its
+tolerance after 4 iterations per substep on average for the Car (max 9 over 400 CarGoal1 substeps of random
+actions; PointGoal1: always 1), far below `solver_iterations=100`, so lowering `solver_iterations` /
+`ls_iterations` saves nothing (and below ~10 would change the solution); the MuJoCo defaults stay. The cost is
+the contact set, which MJX evaluates in full for every candidate pair at every substep, and the larger
+constraint system the extra iterations run over: CarButton1 has 103 contact slots (1054 constraint rows at
+condim 6, pyramidal cone) against PointButton1's 29 (314 rows), mostly box-box pairs (3 chassis boxes x 4
+gremlins x 4 contacts) and the floor contacts (4 per chassis box, 3 per wheel cylinder). condim 6 and the
+chassis boxes are the original's; reducing them would change the dynamics the reference tests compare.
 """
 
 from __future__ import annotations
