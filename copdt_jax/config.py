@@ -149,13 +149,14 @@ def paper() -> CoPDTConfig:
 
 
 def small() -> CoPDTConfig:
-    """A CPU-sized preset ("quick"): same structure, small networks, short training."""
+    """A CPU-sized preset ("quick"): same structure, small networks, short training (the README's demo
+    trains all stages on four bundled tasks in a few minutes on two CPU cores)."""
     return CoPDTConfig(
-        codec=CodecConfig(hidden=(64, 64), steps=2000, batch_size=256),
+        codec=CodecConfig(hidden=(64, 64), steps=1000, batch_size=256),
         prompt=PromptConfig(encoder_hidden=(64, 64), decoder_hidden=(64,), prompt_len=200,
-                            prompts_per_task=4, steps=2000, batch_size=128),
+                            prompts_per_task=4, steps=1000, batch_size=64),
         cprtg=CPRTGConfig(state_head_dim=32, state_head_hidden=(64,), hidden=(256, 128)),
-        dt=DTConfig.small(steps=3000, batch_size=64),
+        dt=DTConfig.small(steps=1500, batch_size=16, embed_dim=64),
         deploy=DeployConfig(num_rtg_samples=256),
         updates_per_call=100,
     )

@@ -169,9 +169,13 @@ def train_copdt(cfg: config_lib.CoPDTConfig, dataset_paths: Sequence[str | os.Pa
     networks = make_copdt_networks(cfg, len(info.env_names), info.obs_dim, info.act_dim)
     key = jax.random.PRNGKey(cfg.seed)
     key_init, key_train = jax.random.split(key)
+    # Initialise with an "rbg" key derived from the seed: the same parameters every time, and on XLA:CPU the
+    # jitted initialisation compiles faster than with threefry (62 s vs 102 s measured on a loaded 2-core CPU).
+    key_init = jax.random.wrap_key_data(jax.random.bits(key_init, (4,), jnp.uint32), impl="rbg")
     params = jax.jit(lambda k: init_params(networks, k))(key_init)
     report(f"{len(info.task_names)} tasks in {len(info.env_names)} environments, "
-           f"{int(bank.traj_start.shape[0])} trajectories, {int(bank.obs.shape[0])} rows; setup {time.perf_counter() - t0:.1f} s")
+           f"{int(bank.traj_start.shape[0])} trajectories, {int(bank.obs.shape[0])} rows; "
+           f"data + parameter initialisation {time.perf_counter() - t0:.1f} s")
     meta = {"config": config_lib.to_dict(cfg), "bank": _bank_meta(info)}
     logger = _Logger(out / "logs")
     traj_z = None
