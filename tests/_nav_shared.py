@@ -25,11 +25,12 @@ BATCH = 16  # every batched call uses this batch (one compile per function); row
 DEFAULT_NAMES = ("PointGoal1", "PointButton1", "PointPush1", "PointCircle2", "CarGoal1")
 
 
-def task_params(names, *extra):
-    """pytest params of `names` (optionally zipped with `extra` columns); non-default tasks marked slow."""
+def task_params(names, *extra, slow=()):
+    """pytest params of `names` (optionally zipped with `extra` columns); tasks not in DEFAULT_NAMES, or in
+    `slow`, marked slow."""
     out = []
     for row in zip(names, *extra) if extra else ((n,) for n in names):
-        marks = () if row[0] in DEFAULT_NAMES else (pytest.mark.slow,)
+        marks = () if row[0] in DEFAULT_NAMES and row[0] not in slow else (pytest.mark.slow,)
         out.append(pytest.param(*row, marks=marks, id="-".join(map(str, row))))
     return out
 

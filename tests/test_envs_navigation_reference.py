@@ -43,6 +43,10 @@ SNAPSHOT_STEPS = 40
 ACCEL_TOL = 1e-2  # m/s^2, accelerometer max abs difference (contact forces; measured <= 3e-3, CarCircle1)
 EPISODES_REF, EPISODES_OURS, EPISODE_STEPS = 4, 16, 250
 STAT_SLACK = {"ret": 0.5, "cost_rate": 0.05, "goals": 0.75}
+# Episodes are 250 calls of the batched step: on 2 loaded cores ~0.25 s per call for PointGoal1, ~0.4-0.7 s for
+# PointButton1 / PointPush1 (2-3 min a test) and ~2 s for CarGoal1 (16 x 10 substeps of ~100 contact slots,
+# see envs/navigation/__init__.py); by default they run on PointGoal1 and PointCircle2 only.
+EPISODES_SLOW = ("PointButton1", "PointPush1", "CarGoal1")
 
 
 def _need_reference():
@@ -191,7 +195,7 @@ def _episodes(name, policy, goal_offset, key):
         actions = np.asarray(actions).transpose(1, 0, 2)
     ret, cost, goals = (np.zeros(EPISODES_OURS) for _ in range(3))
     for t in range(EPISODE_STEPS):
-        a = actions[t] if policy == "random" else _seek_fn(goal_offset)(state.obs)
+        a = actions[t] if policy == "random" else np.asarray(_seek_fn(goal_offset)(state.obs), np.float32)
         state = step(state, a)
         r, c, g = jax.device_get((state.reward, state.info["cost"], state.info["goal_met"]))
         ret, cost, goals = ret + r, cost + c, goals + g
@@ -211,7 +215,7 @@ def _compare_stats(ours, ref, label):
     print(label, "; ".join(report))
 
 
-@pytest.mark.parametrize("name", task_params(NAMES))
+@pytest.mark.parametrize("name", task_params(NAMES, slow=EPISODES_SLOW))
 def test_random_episode_statistics(name, tmp_path):
     ref = _run_reference(tmp_path, "episodes", name, "--episodes", EPISODES_REF, "--steps", EPISODE_STEPS)
     ours = _episodes(name, "random", 0, jax.random.PRNGKey(0))
@@ -219,7 +223,7 @@ def test_random_episode_statistics(name, tmp_path):
 
 
 @pytest.mark.parametrize("name,goal_offset",
-                         task_params(["PointGoal1", "PointGoal2", "PointButton1"], [12, 12, 28]))
+                         task_params(["PointGoal1", "PointGoal2", "PointButton1"], [12, 12, 28], slow=EPISODES_SLOW))
 def test_goal_seeking_episode_statistics(name, goal_offset, tmp_path):
     ref = _run_reference(tmp_path, "episodes", name, "--episodes", EPISODES_REF, "--steps", EPISODE_STEPS,
                          "--policy", "seek", "--goal-offset", goal_offset)
