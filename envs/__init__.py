@@ -4,6 +4,11 @@
     env = envs.make("SafetyHopperVelocity-v1")      # or "OfflineHopperVelocityGymnasium-v1", "HopperVelocityV1"
     state = jax.jit(env.reset)(jax.random.PRNGKey(0))
     state = jax.jit(env.step)(state, action)          # state.info["cost"] is 0.0 or 1.0
+
+Velocity tasks (envs/velocity.py): {Ant, HalfCheetah, Hopper, Swimmer, Walker2d}VelocityV{0, 1, 2}, V0/V1 as
+Safety-Gymnasium's -v0/-v1, V2 the paper's transfer threshold; any other threshold with
+`envs.make("AntVelocityV1", cost_threshold=2.4)`. The 1000-step limit comes from Brax's EpisodeWrapper
+(`envs.spec(name).episode_length`).
 """
 
 from envs.base import DsrlConstants, MjxEnv, TaskSpec

@@ -32,8 +32,13 @@ Facts checked against the reference (safety-gymnasium 1.0.0 on gymnasium 0.28.1,
 - Ant reward has no contact-force term (v4 default use_contact_forces=False), obs 27 (no cfrc_ext).
 - Reset: qpos0 + U(+-s); qvel: s * N(0, 1) for Ant/HalfCheetah, U(+-s) for the others.
 - Safety-Gymnasium registers all ten ids with max_episode_steps=1000 (Brax's EpisodeWrapper gives the limit;
-  `TaskSpec.episode_length` = 1000). The spec (`shared/spec/safety-tasks.md`) agrees with all of the above;
-  it does not mention the unclipped-action control cost nor the RK4-stage `xpos` detail.
+  `TaskSpec.episode_length` = 1000).
+- Physics: MuJoCo 4 / MJX 3.17 differ from the reference's MuJoCo 2.3.3 in the contact margin of a geom pair
+  and (MJX only) in the plane-capsule contact frame; `envs/locomotion_models.py` corrects both, after which
+  all five robots match the reference to ~1e-12 in float64 (tests/test_envs_velocity_reference.py).
+Spec vs reference: the spec (`shared/spec/safety-tasks.md`) agrees with all of the above but omits the
+unclipped-action control cost and the `xpos` detail; its MJX note (Ant drifting ~5e-2 after 50 physics
+steps) describes the uncorrected models.
 """
 
 from __future__ import annotations
@@ -61,7 +66,8 @@ def _ant_healthy(qpos: jax.Array, qvel: jax.Array) -> jax.Array:
 def _hopper_healthy(qpos: jax.Array, qvel: jax.Array) -> jax.Array:
     state = jnp.concatenate([qpos, qvel])[2:]
     z, angle = qpos[1], qpos[2]
-    return jnp.all((state > -100.0) & (state < 100.0)) & (z > 0.7) & (z < jnp.inf) & (angle > -0.2) & (angle < 0.2)
+    healthy_state = jnp.all((state > -100.0) & (state < 100.0))
+    return healthy_state & (z > 0.7) & (z < jnp.inf) & (angle > -0.2) & (angle < 0.2)
 
 
 def _walker2d_healthy(qpos: jax.Array, qvel: jax.Array) -> jax.Array:
@@ -155,7 +161,9 @@ class VelocityEnv(MjxEnv):
         super().__init__(mj_model, robot.frame_skip)
         self.robot = robot
         self.cost_threshold = float(cost_threshold)
-        self.reset_noise_scale = robot.reset_noise_scale if reset_noise_scale is None else float(reset_noise_scale)
+        if reset_noise_scale is None:
+            reset_noise_scale = robot.reset_noise_scale
+        self.reset_noise_scale = float(reset_noise_scale)
         self.terminate_when_unhealthy = bool(terminate_when_unhealthy)
         self.cost_velocity = cost_velocity
         self._init_qpos = jnp.asarray(mj_model.qpos0)

@@ -89,7 +89,8 @@ def test_reset_and_step_under_jit(robot):
     m = state.metrics
     total = float(m["reward_forward"] + m["reward_ctrl"] + m["reward_survive"])
     assert float(state.reward) == pytest.approx(total, rel=1e-6, abs=1e-6)
-    assert float(m["reward_ctrl"]) == pytest.approx(-velocity.ROBOTS[robot].ctrl_cost_weight * float(jnp.sum(actions[-1] ** 2)), rel=1e-6)
+    ctrl_cost = velocity.ROBOTS[robot].ctrl_cost_weight * float(jnp.sum(actions[-1] ** 2))
+    assert float(m["reward_ctrl"]) == pytest.approx(-ctrl_cost, rel=1e-6)
 
 
 def _cost_check(env, step, state, qvel, expect_cost):

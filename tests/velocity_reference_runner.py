@@ -26,7 +26,8 @@ def main(in_path: str, out_path: str) -> None:
     n_episodes, horizon = actions.shape[:2]
     obs_size = env.observation_space.shape[0]
     obs = np.full((n_episodes, horizon + 1, obs_size), np.nan)
-    out = {k: np.full((n_episodes, horizon), np.nan) for k in ("reward", "cost", "terminated", "x_velocity", "y_velocity")}
+    keys = ("reward", "cost", "terminated", "x_velocity", "y_velocity")
+    out = {k: np.full((n_episodes, horizon), np.nan) for k in keys}
     length = np.zeros(n_episodes, dtype=np.int64)
     for e in range(n_episodes):
         env.reset(seed=e)
