@@ -57,6 +57,8 @@ def main(argv=None) -> None:
     p.add_argument("--scan", type=int, default=50)
     p.add_argument("--act-steps", type=int, default=200)
     p.add_argument("--episodes", type=int, default=4096)
+    p.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32",
+                   help="compute dtype of the transformer blocks (DTConfig.compute_dtype)")
     p.add_argument("--skip", nargs="*", default=[], help="parts to skip: dt_update policy_scan act act_batch")
     a = p.parse_args(argv)
     if a.preset == "paper":
@@ -64,7 +66,7 @@ def main(argv=None) -> None:
     device = jax.devices()[0].device_kind
     cfg = C.paper()
     cfg = cfg.replace(dt=dataclasses.replace(cfg.dt, batch_size=a.batch, context_len=a.context, embed_dim=a.embed,
-                                             num_layers=a.layers, num_heads=a.heads),
+                                             num_layers=a.layers, num_heads=a.heads, compute_dtype=a.dtype),
                       deploy=dataclasses.replace(cfg.deploy, num_rtg_samples=a.rtg_samples),
                       updates_per_call=a.scan)
     const, data = synthetic_task(0, "PointButton1", "PointButton", 76, 2, 1000, 8)
@@ -73,6 +75,7 @@ def main(argv=None) -> None:
     params = jax.jit(lambda k: init_params(nets, k))(jax.random.PRNGKey(0))
     key = jax.random.PRNGKey(1)
     common = dict(device=device, batch=a.batch, context=a.context, embed=a.embed, layers=a.layers, heads=a.heads,
+                  dtype=a.dtype,
                   backend=jax.default_backend())
 
     frozen = {"codecs": params["codecs"], "prompt_encoder": params["prompt_encoder"],

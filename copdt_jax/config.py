@@ -101,9 +101,14 @@ class DTConfig:
     lambda_h: float = 0.1
     lambda_c: float = 0.02
     cost_scale: float = 0.01  # CTG token = CTG * cost_scale
+    compute_dtype: str = "float32"  # "bfloat16": the blocks' matmuls in bf16 (accelerators), params float32
     steps: int = 200_000
     batch_size: int = 1024  # per task
     optim: OptimConfig = OptimConfig()
+
+    def __post_init__(self):
+        if self.compute_dtype not in ("float32", "bfloat16"):
+            raise ValueError(f"dt.compute_dtype must be 'float32' or 'bfloat16', got {self.compute_dtype!r}")
 
     @classmethod
     def small(cls, **overrides) -> "DTConfig":

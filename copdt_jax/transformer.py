@@ -10,6 +10,11 @@ Sequence layout for a window of K steps (CoPDT's Eq. 13 order):
 - a learned timestep embedding (max_timestep + 1 entries) is added to the 4 tokens of each step;
 - z: ONE prefix token Dense(z) (no timestep); it conditions every later token through attention.
 Then embedding LayerNorm + dropout, `num_layers` pre-LN causal blocks, final LayerNorm (OSRL's CDT).
+
+Mixed precision (`dtype="bfloat16"`): the blocks' matrix products (qkv, attention, out, MLP) run in bfloat16
+while the parameters, the residual stream, LayerNorms, the softmax, embeddings and heads stay float32, the
+usual recipe for transformers on accelerators (bfloat16 tensor-core matmuls; no loss scaling is needed since
+bfloat16 keeps float32's exponent range).
 The action distribution is read at the STATE token of each step (Dense -> action_head_dim -> env-specific
 EnvMLP -> mean, log_std), the cost prediction at the ACTION token (Dense -> scalar, squared error in Eq. 12).
 """
@@ -36,14 +41,16 @@ class CausalSelfAttention(nn.Module):
 
     num_heads: int
     dropout: float = 0.0
+    dtype: str = "float32"  # compute dtype of the matrix products
 
     @nn.compact
     def __call__(self, x: jax.Array, key_mask: jax.Array, deterministic: bool) -> jax.Array:
         *lead, t, e = x.shape
+        dt = jnp.dtype(self.dtype)
         if e % self.num_heads:
             raise ValueError(f"embed_dim {e} is not divisible by num_heads {self.num_heads}")
         hd = e // self.num_heads
-        qkv = nn.Dense(3 * e, kernel_init=_dense_init, name="qkv")(x)
+        qkv = nn.Dense(3 * e, kernel_init=_dense_init, dtype=dt, name="qkv")(x)
         q, k, v = jnp.split(qkv.reshape(*lead, t, 3, self.num_heads, hd), 3, axis=-3)
         q, k, v = (y.squeeze(-3) for y in (q, k, v))  # [..., T, H, hd]
         causal = jnp.tril(jnp.ones((t, t), bool))
@@ -53,13 +60,13 @@ class CausalSelfAttention(nn.Module):
             m = jnp.broadcast_to(mask, (*lead, 1, t, t)).reshape((-1, 1, t, t))
             out = jax.nn.dot_product_attention(flat(q), flat(k), flat(v), mask=m).reshape(*lead, t, self.num_heads, hd)
         else:
-            logits = jnp.einsum("...qhd,...khd->...hqk", q, k) * (hd ** -0.5)
+            logits = jnp.einsum("...qhd,...khd->...hqk", q, k).astype(jnp.float32) * (hd ** -0.5)
             logits = jnp.where(mask, logits, jnp.finfo(logits.dtype).min)
             weights = jax.nn.softmax(logits, axis=-1)
             if self.dropout > 0.0:
                 weights = nn.Dropout(self.dropout)(weights, deterministic=False)
-            out = jnp.einsum("...hqk,...khd->...qhd", weights, v)
-        return nn.Dense(e, kernel_init=_dense_init, name="out")(out.reshape(*lead, t, e))
+            out = jnp.einsum("...hqk,...khd->...qhd", weights.astype(dt), v)
+        return nn.Dense(e, kernel_init=_dense_init, dtype=dt, name="out")(out.reshape(*lead, t, e))
 
 
 class Block(nn.Module):
@@ -67,17 +74,18 @@ class Block(nn.Module):
 
     num_heads: int
     dropout: float = 0.0
+    dtype: str = "float32"
 
     @nn.compact
     def __call__(self, x: jax.Array, key_mask: jax.Array, deterministic: bool) -> jax.Array:
-        e = x.shape[-1]
-        h = CausalSelfAttention(self.num_heads, self.dropout, name="attn")(
+        e, dt = x.shape[-1], jnp.dtype(self.dtype)
+        h = CausalSelfAttention(self.num_heads, self.dropout, self.dtype, name="attn")(
             nn.LayerNorm(name="ln_1")(x), key_mask, deterministic)
-        x = x + nn.Dropout(self.dropout)(h, deterministic=deterministic)
+        x = x + nn.Dropout(self.dropout)(h, deterministic=deterministic).astype(x.dtype)
         h = nn.LayerNorm(name="ln_2")(x)
-        h = nn.Dense(4 * e, kernel_init=_dense_init, name="mlp_in")(h)
-        h = nn.Dense(e, kernel_init=_dense_init, name="mlp_out")(nn.gelu(h))
-        return x + nn.Dropout(self.dropout)(h, deterministic=deterministic)
+        h = nn.Dense(4 * e, kernel_init=_dense_init, dtype=dt, name="mlp_in")(h)
+        h = nn.Dense(e, kernel_init=_dense_init, dtype=dt, name="mlp_out")(nn.gelu(h))
+        return x + nn.Dropout(self.dropout)(h, deterministic=deterministic).astype(x.dtype)
 
 
 class DecisionTransformer(nn.Module):
@@ -110,6 +118,7 @@ class DecisionTransformer(nn.Module):
     min_log_std: float = -5.0
     max_log_std: float = 2.0
     z_prefix: bool = True
+    dtype: str = "float32"  # compute dtype of the transformer blocks ("bfloat16": mixed precision)
 
     @nn.compact
     def __call__(self, ctg, rtg, obs, actions, timesteps, mask, z, env, deterministic: bool = True):
@@ -135,7 +144,7 @@ class DecisionTransformer(nn.Module):
         x = nn.LayerNorm(name="embed_ln")(seq)
         x = nn.Dropout(self.dropout)(x, deterministic=deterministic)
         for i in range(self.num_layers):
-            x = Block(self.num_heads, self.dropout, name=f"block_{i}")(x, key_mask, deterministic)
+            x = Block(self.num_heads, self.dropout, self.dtype, name=f"block_{i}")(x, key_mask, deterministic)
         x = nn.LayerNorm(name="final_ln")(x)
         x = x[..., p:, :].reshape(*lead, k, 4, e)
         h_state, h_action = x[..., 2, :], x[..., 3, :]

@@ -224,6 +224,26 @@ class TestDecisionTransformer:
         with pytest.raises(Exception):  # no dropout key
             _dt_apply(nets, p, inp, deterministic=False)
 
+    def test_bfloat16_compute_matches_float32(self, nets_params):
+        """compute_dtype bfloat16: same parameters (float32), float32 outputs within bf16 rounding, finite grads;
+        the blocks' matmuls really run in bfloat16 (the jaxpr has bf16 dot_generals)."""
+        nets, p = nets_params
+        nets16 = dataclasses.replace(nets, dt=nets.dt.clone(dtype="bfloat16"))
+        inp = _dt_inputs(9)
+        ref, out = _dt_apply(nets, p["dt"], inp), _dt_apply(nets16, p["dt"], inp)
+        for a, b in zip(ref, out):
+            assert b.dtype == jnp.float32
+            np.testing.assert_allclose(b, a, rtol=5e-2, atol=5e-2)
+        assert not all(np.array_equal(a, b) for a, b in zip(ref, out))
+        jaxpr = str(jax.make_jaxpr(lambda q: nets16.dt.apply({"params": q}, *[inp[k] for k in (
+            "ctg", "rtg", "obs", "actions", "timesteps", "mask", "z")], 1))(p["dt"]))
+        assert "bf16" in jaxpr
+        grads = jax.grad(lambda q: jnp.sum(_dt_apply(nets16, q, inp)[0] ** 2))(p["dt"])
+        chex.assert_trees_all_equal_dtypes(grads, p["dt"])
+        chex.assert_tree_all_finite(grads)
+        with pytest.raises(ValueError, match="compute_dtype"):
+            C.DTConfig(compute_dtype="float64")
+
     def test_log_std_clipping(self, nets_params):
         nets, p = nets_params
         inp = _dt_inputs(7)
