@@ -15,10 +15,14 @@ LOG=$OUT/bench.jsonl
 export PYTHONUNBUFFERED=1
 if [[ $WHAT == env || $WHAT == all ]]; then
   for t in $ENV_TASKS; do
-    python benchmarks/env_throughput.py --tasks "$t" --batch 1 256 4096 --compile-only --compile-cache "$CACHE" \
-      > "$OUT/warm_$t.log" 2>&1 &
+    timeout "${WARM_LIMIT:-300}" python benchmarks/env_throughput.py --tasks "$t" --batch 1 256 4096 \
+      --compile-only --compile-cache "$CACHE" > "$OUT/warm_$t.log" 2>&1 &
   done
 fi
+if [[ -n ${EXTRA:-} ]]; then  # an extra job run during the (CPU-bound) compile phase, e.g. a training run
+  timeout "${EXTRA_LIMIT:-240}" bash -c "$EXTRA" > "$OUT/extra.log" 2>&1
+fi
+wait
 if [[ $WHAT == dt || $WHAT == all ]]; then
   for dtype in float32 bfloat16; do
     python benchmarks/dt_throughput.py --preset paper --dtype $dtype --skip act act_batch | tee -a "$LOG"
@@ -26,7 +30,7 @@ if [[ $WHAT == dt || $WHAT == all ]]; then
   python benchmarks/osrl_cdt.py --batch 1024 --context 20 --embed 512 | tee -a "$LOG"
 fi
 if [[ $WHAT == env || $WHAT == all ]]; then
-  wait
-  python benchmarks/env_throughput.py --tasks $ENV_TASKS --batch 1 256 4096 --steps 100 --repeats 3 \
+  timeout "${ENV_LIMIT:-180}" python benchmarks/env_throughput.py --tasks $ENV_TASKS --batch 1 256 4096 \
+    --steps 100 --repeats 3 \
     --compile-cache "$CACHE" | tee -a "$LOG"
 fi

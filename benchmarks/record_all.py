@@ -20,7 +20,7 @@ import sys
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
 from train.dataset_card import dataset_stats  # noqa: E402
-from train.ppo_config import task_config  # noqa: E402
+from train.ppo_config import field_parser, task_config  # noqa: E402
 from train.ppo_lagrangian import train_behaviour  # noqa: E402
 from train.record import record  # noqa: E402
 
@@ -37,12 +37,23 @@ def main(argv=None) -> int:
     p.add_argument("--noise-levels", default="0,0.2")
     p.add_argument("--max-per-bin", type=int, default=10)
     p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--ppo", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override a PPOLagConfig field of the preset, e.g. --ppo num_updates=300 (repeatable)")
     a = p.parse_args(argv)
+    overrides = {}
+    for item in a.ppo:
+        field, sep, value = item.partition("=")
+        try:
+            if not sep:
+                raise ValueError("no '='")
+            overrides[field] = field_parser(field)(value)
+        except (ValueError, TypeError) as e:
+            p.error(f"--ppo expects FIELD=VALUE with a PPOLagConfig field, got {item!r}: {e}")
     summary = {}
     for task in [t for t in a.tasks.split(",") if t]:
         snaps = pathlib.Path(a.runs) / task / f"seed{a.seed}"
         if not a.skip_train:
-            train_behaviour(task, snaps, task_config(task, a.preset), seed=a.seed)
+            train_behaviour(task, snaps, task_config(task, a.preset, **overrides), seed=a.seed)
         path = record(task, snaps, a.out, seed=a.seed, episodes_per_snapshot=a.episodes_per_snapshot,
                       noise_levels=tuple(float(x) for x in a.noise_levels.split(",")),
                       max_per_bin=a.max_per_bin, overwrite=a.overwrite)

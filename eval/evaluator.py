@@ -4,7 +4,8 @@
 
 For each task, one jitted rollout vmaps all (budget, seed, episode) episodes with the CoPDT deployment step
 inside the graph (X RTG samples and their beta_t-quantile per step, per episode); tasks of different MJX
-models run one after another. Episodes are run in chunks of at most `max_parallel`.
+models run one after another. Episodes are run in chunks of at most `max_parallel`, each chunk split over
+the devices of `mesh` (default: all visible devices; see `eval.rollout`).
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
+from copdt_jax import sharding
 from copdt_jax.policy import EpisodeInput, make_policy
 from eval import report
 from eval.rollout import make_batched_rollout, run_in_chunks
@@ -80,7 +82,7 @@ def _deploy_config(model, opts: EvalOptions):
 
 
 @functools.lru_cache(maxsize=32)
-def _task_rollout(networks, cfg, task: str, length: int, act_size: int, obs_mask_key, act_mask_key):
+def _task_rollout(networks, cfg, task: str, length: int, act_size: int, obs_mask_key, act_mask_key, mesh=None):
     """The jitted batched rollout of one task (cached: repeated evaluations do not recompile).
 
     Task constants (prompt, env index, RTG scale) travel in the broadcast `params` argument
@@ -97,7 +99,8 @@ def _task_rollout(networks, cfg, task: str, length: int, act_size: int, obs_mask
         action, state = act(p["model"], state, obs, last_cost, key, last_reward=last_reward)
         return action[:act_size], state
 
-    return make_batched_rollout(envs.make(task), task_init, task_act, length, pass_reward=cfg.cprtg.mode == "fixed")
+    return make_batched_rollout(envs.make(task), task_init, task_act, length, pass_reward=cfg.cprtg.mode == "fixed",
+                                mesh=mesh)
 
 
 def _hashable(x) -> tuple:
@@ -105,9 +108,15 @@ def _hashable(x) -> tuple:
     return (x.shape, tuple(x.ravel().tolist()))
 
 
-def evaluate(model, opts: EvalOptions = EvalOptions(), report_fn: Callable[[str], None] = print) -> list[dict]:
-    """Runs the protocol; returns one row per episode (see `eval.report.episode_rows`)."""
+def evaluate(model, opts: EvalOptions = EvalOptions(), report_fn: Callable[[str], None] = print,
+             mesh=None) -> list[dict]:
+    """Runs the protocol; returns one row per episode (see `eval.report.episode_rows`).
+
+    mesh: the `jax.sharding.Mesh` whose devices share the episodes (`copdt_jax.sharding.make_mesh`);
+    None: all visible devices. The returns do not depend on the device count.
+    """
     budgets = validate_budgets(opts.budgets)
+    mesh = sharding.make_mesh() if mesh is None else mesh
     cfg = _deploy_config(model, opts)
     names = opts.tasks or tuple(t.task for t in model.tasks)
     rows = []
@@ -120,7 +129,7 @@ def evaluate(model, opts: EvalOptions = EvalOptions(), report_fn: Callable[[str]
                              f"the model was trained on {const.obs_dim}/{const.act_dim}")
         length = opts.episode_length or spec.episode_length
         rollout = _task_rollout(model.networks, cfg, const.task, length, spec.action_size,
-                                _hashable(model.deploy["obs_mask"]), _hashable(model.deploy["act_mask"]))
+                                _hashable(model.deploy["obs_mask"]), _hashable(model.deploy["act_mask"]), mesh)
         task_params = {"model": model.params, "prompt": jax.tree.map(lambda x: x[m], model.deploy["prompts"]),
                        "env": model.deploy["task_env"][m], "scale": model.deploy["reward_scale"][m]}
         grid_b, grid_s, grid_e = (g.ravel() for g in np.meshgrid(
@@ -131,22 +140,23 @@ def evaluate(model, opts: EvalOptions = EvalOptions(), report_fn: Callable[[str]
             jax.random.PRNGKey(s), m), b), e))(jnp.asarray(grid_s), jnp.asarray(grid_b), jnp.asarray(grid_e))
         inputs = {"budget": jnp.asarray(budget_vals), "target_return": jnp.asarray(targets)}
         t0 = time.perf_counter()
-        stats = run_in_chunks(rollout, task_params, inputs, keys, opts.max_parallel)
+        stats = run_in_chunks(rollout, task_params, inputs, keys, opts.max_parallel, mesh=mesh)
         dt = time.perf_counter() - t0
         rows += report.episode_rows(name, budget_vals, grid_s, grid_e, stats.reward_return, stats.cost_return,
                                     stats.length, rmin=const.rmin, rmax=const.rmax, action_mode=cfg.deploy.action,
                                     beta_end=cfg.deploy.beta_end)
-        report_fn(f"[eval] {name}: {len(keys)} episodes x {length} steps in {dt:.1f} s (compile included), "
+        report_fn(f"[eval] {name}: {len(keys)} episodes x {length} steps on {sharding.device_count(mesh)} device(s) "
+                  f"in {dt:.1f} s (compile included), "
                   f"mean cost {np.mean(stats.cost_return):.1f}, mean return {np.mean(stats.reward_return):.1f}")
     return rows
 
 
 def beta_sweep(model, beta_ends: Sequence[float], opts: EvalOptions = EvalOptions(),
-               report_fn: Callable[[str], None] = print) -> list[dict]:
+               report_fn: Callable[[str], None] = print, mesh=None) -> list[dict]:
     """Normalised reward/cost per task for each beta_end (paper Fig. 7), without retraining."""
     points = []
     for b in beta_ends:
-        rows = evaluate(model, dataclasses.replace(opts, beta_end=float(b)), report_fn)
+        rows = evaluate(model, dataclasses.replace(opts, beta_end=float(b)), report_fn, mesh=mesh)
         for t in report.summarize(rows)["per_task"]:
             points.append(dict(task=t["task"], beta_end=float(b), normalized_reward=t["normalized_reward"],
                                normalized_cost=t["normalized_cost"]))

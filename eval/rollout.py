@@ -11,6 +11,11 @@ Correctness rules (users of other tools have been bitten here):
     time limit; nothing after the first done counts (the env is stepped on, but masked);
   * `last_cost` handed to `act` is the previous step's cost (0 at the first step), so a CTG is updated as
     C_{t+1} = C_t - c_t.
+
+Devices: given a `mesh` (`copdt_jax.sharding.make_mesh`), the episode axis is split over its "data" axis
+(each device runs its share of the episodes; params replicated) and the results come back replicated;
+`run_in_chunks` pads every chunk to a multiple of the device count. Episodes are independent and keyed
+individually, so the returns equal those of the unsharded rollout (mesh=None, plain jit).
 """
 
 from __future__ import annotations
@@ -22,6 +27,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
+
+from copdt_jax import sharding
 
 PolicyInit = Callable[[Any, Any, jax.Array], Any]
 PolicyAct = Callable[[Any, Any, jax.Array, jax.Array, jax.Array], tuple[jax.Array, Any]]
@@ -69,28 +76,53 @@ def make_episode_fn(env, init: PolicyInit, act: PolicyAct, episode_length: int, 
     return episode
 
 
-def make_batched_rollout(env, init: PolicyInit, act: PolicyAct, episode_length: int, pass_reward: bool = False):
-    """Jitted `rollout(params, episode_inputs, keys) -> EpisodeStats [N]`, episodes vmapped."""
-    episode = make_episode_fn(env, init, act, episode_length, pass_reward)
-    return jax.jit(jax.vmap(episode, in_axes=(None, 0, 0)))
+def make_batched_rollout(env, init: PolicyInit, act: PolicyAct, episode_length: int, pass_reward: bool = False,
+                         mesh=None):
+    """Jitted `rollout(params, episode_inputs, keys) -> EpisodeStats [N]`, episodes vmapped.
 
-
-def run_in_chunks(rollout, params, episode_inputs, keys: jax.Array, max_parallel: int) -> EpisodeStats:
-    """Runs `rollout` over N episodes at most `max_parallel` at a time (memory bound).
-
-    The last chunk is padded to the chunk size (repeating its first episode) so that every call has the
-    same shapes and the rollout compiles once; the padding is dropped from the result.
+    mesh: split the N episodes over the mesh's "data" axis. N must divide by its device count and the
+    arguments must be placed as `run_in_chunks` places them: params `sharding.replicate`d, episode inputs
+    and keys `sharding.shard_leading`. The stats come back replicated. None: a plain single-device jit.
     """
-    n = int(keys.shape[0])
+    episode = jax.vmap(make_episode_fn(env, init, act, episode_length, pass_reward), in_axes=(None, 0, 0))
+    if mesh is None:
+        return jax.jit(episode)
+    rep, split = sharding.replicated(mesh), sharding.data_sharded(mesh)
+    return jax.jit(episode, in_shardings=(rep, split, split), out_shardings=rep)
+
+
+def chunk_size(n: int, max_parallel: int, num_devices: int = 1) -> int:
+    """Episodes per rollout call: min(n, max_parallel), made a multiple of `num_devices` (rounded up when
+    that stays within max_parallel, else down; at least one episode per device)."""
     if max_parallel <= 0:
         raise ValueError(f"max_parallel must be positive, got {max_parallel}")
     chunk = min(n, max_parallel)
+    if chunk % num_devices:
+        up = -(-chunk // num_devices) * num_devices
+        chunk = up if up <= max_parallel else max((max_parallel // num_devices) * num_devices, num_devices)
+    return chunk
+
+
+def run_in_chunks(rollout, params, episode_inputs, keys: jax.Array, max_parallel: int, mesh=None) -> EpisodeStats:
+    """Runs `rollout` over N episodes at most `max_parallel` at a time (memory bound).
+
+    The last chunk is padded to the chunk size (repeating its first episode) so that every call has the
+    same shapes and the rollout compiles once; the padding is dropped from the result. With a `mesh` (the
+    one `rollout` was made for) the chunk is a multiple of its device count (see `chunk_size`) and the
+    episodes of a chunk are split over the devices.
+    """
+    n = int(keys.shape[0])
+    chunk = chunk_size(n, max_parallel, 1 if mesh is None else sharding.device_count(mesh))
+    if mesh is not None:
+        params = sharding.replicate(params, mesh)
     outs = []
     for i in range(math.ceil(n / chunk)):
         idx = np.arange(i * chunk, min((i + 1) * chunk, n))
         pad = chunk - len(idx)
         idx = np.concatenate([idx, np.full(pad, idx[0])]) if pad else idx
-        sub_inputs = jax.tree.map(lambda x: x[idx], episode_inputs)
-        stats = rollout(params, sub_inputs, keys[idx])
+        sub_inputs, sub_keys = jax.tree.map(lambda x: x[idx], episode_inputs), keys[idx]
+        if mesh is not None:
+            sub_inputs, sub_keys = sharding.shard_leading((sub_inputs, sub_keys), mesh)
+        stats = rollout(params, sub_inputs, sub_keys)
         outs.append(jax.tree.map(lambda x: np.asarray(x)[: chunk - pad], stats))
     return jax.tree.map(lambda *xs: np.concatenate(xs), *outs)

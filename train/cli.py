@@ -9,7 +9,12 @@
     copdt record --task HopperVelocityV1 --snapshots runs/behaviour/hopper --out data/
 
 JAX's persistent compilation cache is on by default (~/.cache/copdt-jax/xla, or $COPDT_JAX_CACHE;
---no-compile-cache turns it off). Errors in the input (unknown task, bad budget, invalid dataset, a
+--no-compile-cache turns it off).
+
+Devices: train / eval / sweep / demo use every visible device (data-parallel training, episodes split over
+the devices); --devices N takes the first N. Several hosts: start the same command in every process with
+--coordinator HOST:PORT --num-processes N --process-id I (process 0 hosts the coordinator; the run
+directory must be on a filesystem all hosts share). Errors in the input (unknown task, bad budget, invalid dataset, a
 checkpoint of another configuration) print one line and exit with status 2; nothing is overwritten.
 """
 
@@ -35,6 +40,50 @@ def _enable_compile_cache(enabled: bool) -> None:
     path = os.environ.get("COPDT_JAX_CACHE", os.path.expanduser("~/.cache/copdt-jax/xla"))
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+def _positive_int(s: str) -> int:
+    try:
+        v = int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{s!r} is not an integer") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"{s!r} must be a positive integer")
+    return v
+
+
+def _nonnegative_int(s: str) -> int:
+    try:
+        v = int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{s!r} is not an integer") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"{s!r} must be a non-negative integer")
+    return v
+
+
+def _setup_devices(args):
+    """jax.distributed.initialize (if asked for) before anything touches JAX devices, then the mesh."""
+    from copdt_jax import sharding
+
+    if sharding.initialize_distributed(args.coordinator, args.num_processes, args.process_id):
+        import jax
+        print(f"process {jax.process_index()} of {jax.process_count()}: {jax.local_device_count()} local device(s), "
+              f"{jax.device_count()} in all")
+    return sharding.make_mesh(args.devices)
+
+
+def _mesh(args):
+    """The device mesh of this command (set up by `main`; built here when a command is called directly)."""
+    if getattr(args, "mesh", None) is None:
+        args.mesh = _setup_devices(args)
+    return args.mesh
+
+
+def _is_primary() -> bool:
+    import jax
+
+    return jax.process_index() == 0
 
 
 def _positive_float(s: str) -> float:
@@ -85,7 +134,8 @@ def cmd_train(args) -> int:
 
     t0 = time.perf_counter()
     out = train_copdt(_config(args), _data_files(args.data), args.out, stages=args.stages or ("codecs", "prompt", "policy"),
-                      resume=args.resume, checkpoint_every=args.checkpoint_every, progress=not args.no_progress)
+                      resume=args.resume, checkpoint_every=args.checkpoint_every,
+                      progress=not args.no_progress and _is_primary(), mesh=_mesh(args))
     print(f"model written to {out} ({time.perf_counter() - t0:.1f} s)")
     return 0
 
@@ -105,14 +155,16 @@ def _evaluate_and_report(model_dir, args, out_dir) -> dict:
     from eval.evaluator import evaluate
     from train.pipeline import load_model
 
-    model = load_model(model_dir)
+    model = load_model(model_dir, mesh=_mesh(args))
     opts = _eval_options(args)
     t0 = time.perf_counter()
-    rows = evaluate(model, opts)
+    rows = evaluate(model, opts, mesh=_mesh(args))
     summary = report.summarize(rows)
     meta = dict(model=str(model_dir), setting=args.setting, options=dataclasses.asdict(opts),
                 action_mode=model.config.deploy.action if opts.action is None else opts.action,
-                eval_seconds=time.perf_counter() - t0)
+                eval_seconds=time.perf_counter() - t0, devices=int(_mesh(args).devices.size))
+    if not _is_primary():  # process 0 writes the reports of a multi-process run
+        return summary
     paths = report.write_reports(str(out_dir), rows, summary, meta)
     print(report.markdown_table(summary))
     print(f"reports: {', '.join(paths.values())}")
@@ -130,8 +182,10 @@ def cmd_sweep(args) -> int:
     from eval.evaluator import beta_sweep
     from train.pipeline import load_model
 
-    model = load_model(args.model)
-    points = beta_sweep(model, args.beta_ends, _eval_options(args))
+    model = load_model(args.model, mesh=_mesh(args))
+    points = beta_sweep(model, args.beta_ends, _eval_options(args), mesh=_mesh(args))
+    if not _is_primary():
+        return 0
     out = pathlib.Path(args.out or pathlib.Path(args.model).parent / "eval")
     out.mkdir(parents=True, exist_ok=True)
     report.plot_beta_sweep(points, str(out / "beta_sweep.png"))
@@ -147,12 +201,14 @@ def cmd_demo(args) -> int:
     files = _data_files([args.data])
     out = pathlib.Path(args.out)
     t0 = time.perf_counter()
-    model_dir = train_copdt(_config(args), files, out, resume=args.resume, progress=not args.no_progress)
+    model_dir = train_copdt(_config(args), files, out, resume=args.resume,
+                            progress=not args.no_progress and _is_primary(), mesh=_mesh(args))
     t1 = time.perf_counter()
     summary = _evaluate_and_report(model_dir, args, out / "eval")
     t2 = time.perf_counter()
-    print(f"demo: training {t1 - t0:.0f} s, evaluation {t2 - t1:.0f} s, total {t2 - t0:.0f} s; "
-          f"{summary['num_safe']}/{summary['num_tasks']} tasks safe")
+    if _is_primary():
+        print(f"demo: training {t1 - t0:.0f} s, evaluation {t2 - t1:.0f} s, total {t2 - t0:.0f} s; "
+              f"{summary['num_safe']}/{summary['num_tasks']} tasks safe")
     return 0
 
 
@@ -186,6 +242,15 @@ def _add_train_args(p, preset="quick"):
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
+def _add_device_args(p):
+    g = p.add_argument_group("devices", "data parallelism over a 1-D device mesh; several processes / hosts")
+    g.add_argument("--devices", type=_positive_int, metavar="N", help="use the first N visible devices (default: all)")
+    g.add_argument("--coordinator", metavar="HOST:PORT",
+                   help="multi-process run: address of the coordinator (process 0), the same in every process")
+    g.add_argument("--num-processes", type=_positive_int, metavar="N", help="multi-process run: number of processes")
+    g.add_argument("--process-id", type=_nonnegative_int, metavar="I", help="multi-process run: this process, 0..N-1")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="copdt", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--no-compile-cache", action="store_true", help="do not use JAX's persistent compilation cache")
@@ -198,17 +263,20 @@ def build_parser() -> argparse.ArgumentParser:
                    help="train only these stages (the others are taken from the run's checkpoints)")
     t.add_argument("--checkpoint-every", type=int, default=10, help="host calls between checkpoints (default 10)")
     _add_train_args(t)
+    _add_device_args(t)
     t.set_defaults(func=cmd_train)
 
     e = sub.add_parser("eval", help="evaluate a trained model across budgets on the MJX tasks")
     e.add_argument("model", help="the model directory of a run (<run>/model)")
     _add_eval_args(e)
+    _add_device_args(e)
     e.set_defaults(func=cmd_eval)
 
     s = sub.add_parser("sweep", help="beta_end sweep without retraining (paper Fig. 7)")
     s.add_argument("model")
     s.add_argument("--beta-ends", type=float, nargs="+", default=[0.5, 0.6, 0.7, 0.8, 0.9])
     _add_eval_args(s, episodes=5, seeds=(0,))
+    _add_device_args(s)
     s.set_defaults(func=cmd_sweep)
 
     d = sub.add_parser("demo", help="bundled data -> all training stages (quick) -> evaluation over budgets 10/20/40/80")
@@ -216,6 +284,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--out", default="runs/demo", help="run directory (default runs/demo)")
     _add_train_args(d)
     _add_eval_args(d, episodes=5, seeds=(0,), with_out=False)
+    _add_device_args(d)
     d.set_defaults(func=cmd_demo)
 
     for name, module, text in (("stats", "train.dataset_card", "dataset cards and the quality bar of DSRL files"),
@@ -237,14 +306,16 @@ def main(argv=None) -> int:
     from copdt_jax.checkpoint import CheckpointError
     from copdt_jax.dsrl_io import DatasetError
     from train.pipeline import TrainingDiverged
+    from copdt_jax.sharding import DistributedInitError
 
     try:
         if args.func is None:
             import importlib
             return int(importlib.import_module(args.module).main(args.args) or 0)
+        args.mesh = _setup_devices(args)
         return args.func(args)
-    except (DatasetError, CheckpointError, TrainingDiverged, FileExistsError, FileNotFoundError, KeyError,
-            ValueError, TypeError) as e:
+    except (DatasetError, CheckpointError, TrainingDiverged, DistributedInitError, FileExistsError,
+            FileNotFoundError, KeyError, ValueError, TypeError) as e:
         msg = e.args[0] if isinstance(e, KeyError) and e.args else e
         print(f"copdt {args.command}: error: {msg}", file=sys.stderr)
         return 2

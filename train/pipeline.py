@@ -10,6 +10,14 @@ stops the run with `TrainingDiverged` naming the stage and update; the checkpoin
 
 The finished model (`<out>/model`) carries everything evaluation needs: all parameters, the configuration,
 the task layout, each task's deployment prompt tau* and its per-trajectory returns (for hand-set targets).
+
+Devices: every stage trains data-parallel on a 1-D `jax.sharding` mesh (axis "data", see
+`copdt_jax.sharding`): each task's batch is split over the devices, parameters and optimiser state are
+replicated, and XLA inserts the gradient all-reduce. `mesh=None` means all visible devices (one device is a
+1-device mesh: the same code path). The per-task batch sizes must divide by the device count. Checkpoints
+and the model hold replicated arrays and restore onto whatever mesh is current (`load_model(..., mesh)`),
+so a run may resume, or a model be evaluated, on another device count. With several processes
+(`copdt_jax.sharding.initialize_distributed`) only process 0 writes logs and reports.
 """
 
 from __future__ import annotations
@@ -28,6 +36,7 @@ import numpy as np
 
 from copdt_jax import config as config_lib
 from copdt_jax import dsrl_io
+from copdt_jax import sharding
 from copdt_jax.checkpoint import Checkpointer, CheckpointError
 from copdt_jax.dataset import BankInfo, TrajectoryBank, build_bank, expert_trajectory, prompt_from_trajectory
 from copdt_jax.networks import CoPDTNetworks, init_params, make_copdt_networks
@@ -79,14 +88,20 @@ def _bank_meta(info: BankInfo) -> dict:
 class _Logger:
     """Appends metrics to <dir>/<stage>.csv and TensorBoard event files under <dir>/tb."""
 
-    def __init__(self, directory: pathlib.Path):
+    def __init__(self, directory: pathlib.Path, enabled: bool = True):
+        """enabled=False (the non-primary processes of a multi-process run): writes nothing."""
+        self.directory = directory
+        self.tb = None
+        if not enabled:
+            return
         from tensorboardX import SummaryWriter
 
-        self.directory = directory
         directory.mkdir(parents=True, exist_ok=True)
         self.tb = SummaryWriter(str(directory / "tb"))
 
     def log(self, stage: str, step: int, metrics: dict) -> None:
+        if self.tb is None:
+            return
         path = self.directory / f"{stage}.csv"
         row = {"step": step, **{k: float(v) for k, v in sorted(metrics.items())}}
         new = not path.exists()
@@ -100,12 +115,15 @@ class _Logger:
                 self.tb.add_scalar(f"{stage}/{k}", v, step)
 
     def close(self) -> None:
-        self.tb.close()
+        if self.tb is not None:
+            self.tb.close()
 
 
 def _run_stage(name, stage, params, frozen, bank, key, ck: Checkpointer, meta: dict, logger: _Logger,
-               checkpoint_every: int, resume: bool, report: Callable[[str], None], progress: bool):
-    state = stage.init(params)
+               checkpoint_every: int, resume: bool, report: Callable[[str], None], progress: bool, mesh):
+    # `stage` is sharded for `mesh` (sharding.shard_stage); its compiled run takes replicated arguments.
+    state = sharding.replicate(stage.init(params), mesh)
+    frozen, bank, key = sharding.replicate((frozen, bank, key), mesh)
     if resume and ck.latest_step() is not None:
         state, saved = ck.restore(state)
         as_json = lambda x: json.loads(json.dumps(x))  # tuples -> lists, as stored
@@ -125,7 +143,7 @@ def _run_stage(name, stage, params, frozen, bank, key, ck: Checkpointer, meta: d
         bar = tqdm(total=calls, desc=f"{name}", unit="call", leave=False)
     run_s = 0.0
     for i in range(calls):
-        key_i = jax.random.fold_in(key, int(state.step))
+        key_i = sharding.replicate(jax.random.fold_in(key, int(state.step)), mesh)
         t1 = time.perf_counter()
         new_state, metrics = compiled(state, frozen, bank, key_i)
         metrics = jax.device_get(metrics)
@@ -153,16 +171,46 @@ def _run_stage(name, stage, params, frozen, bank, key, ck: Checkpointer, meta: d
     return state
 
 
+def _active_stages(cfg: config_lib.CoPDTConfig) -> list[str]:
+    return [s for s in STAGES if not (s == "prompt" and cfg.prompt.mode == "none")]
+
+
+def _stage_batch_size(cfg: config_lib.CoPDTConfig, name: str) -> int:
+    return {"codecs": cfg.codec.batch_size, "prompt": cfg.prompt.batch_size, "policy": cfg.dt.batch_size}[name]
+
+
+def check_batch_sizes(cfg: config_lib.CoPDTConfig, mesh, stages: Sequence[str] = STAGES) -> None:
+    """ValueError naming the configuration field if a trained stage's per-task batch does not divide by the
+    mesh's device count (data parallelism splits every task's batch evenly over the devices)."""
+    for name in _active_stages(cfg):
+        if name in stages:
+            sharding.check_divisible(_stage_batch_size(cfg, name), mesh, sharding.STAGE_BATCH_FIELDS[name])
+
+
 def train_copdt(cfg: config_lib.CoPDTConfig, dataset_paths: Sequence[str | os.PathLike], out_dir: str | os.PathLike, *,
                 stages: Sequence[str] = STAGES, resume: bool = False, checkpoint_every: int = 10,
-                report: Callable[[str], None] = print, progress: bool = True) -> pathlib.Path:
-    """Trains the requested stages (in Algorithm 1's order) and writes the deployable model; returns its dir."""
+                report: Callable[[str], None] = print, progress: bool = True, mesh=None) -> pathlib.Path:
+    """Trains the requested stages (in Algorithm 1's order) and writes the deployable model; returns its dir.
+
+    mesh: the `jax.sharding.Mesh` (axis "data", `copdt_jax.sharding.make_mesh`) to train data-parallel on;
+    None: all visible devices. The per-task batch sizes (codec/prompt/dt.batch_size) must divide by its
+    device count (ValueError otherwise). On one device this is the plain single-device run.
+    """
     out = pathlib.Path(out_dir)
     unknown = [s for s in stages if s not in STAGES]
     if unknown:
         raise ValueError(f"unknown stage(s) {unknown}; choose from {list(STAGES)}")
+    mesh = sharding.make_mesh() if mesh is None else mesh
+    check_batch_sizes(cfg, mesh, stages)
+    primary = jax.process_index() == 0
+    if not primary:
+        report = lambda s: None  # noqa: E731  (process 0 reports for all)
     if out.exists() and any(out.iterdir()) and not resume:
         raise FileExistsError(f"{out} already holds a run; pass resume=True (--resume) to continue it, or pick another directory")
+    if jax.process_count() > 1:  # every process has checked `out` before process 0 writes into it
+        from jax.experimental import multihost_utils
+        multihost_utils.sync_global_devices("copdt train_copdt: output directory checked")
+    report(f"training on {sharding.describe(mesh)}")
     tasks = load_datasets(dataset_paths)
     t0 = time.perf_counter()
     bank, info = build_bank(tasks)
@@ -172,12 +220,13 @@ def train_copdt(cfg: config_lib.CoPDTConfig, dataset_paths: Sequence[str | os.Pa
     # Initialise with an "rbg" key derived from the seed: the same parameters every time, and on XLA:CPU the
     # jitted initialisation compiles faster than with threefry (62 s vs 102 s measured on a loaded 2-core CPU).
     key_init = jax.random.wrap_key_data(jax.random.bits(key_init, (4,), jnp.uint32), impl="rbg")
-    params = jax.jit(lambda k: init_params(networks, k))(key_init)
+    params = sharding.replicate(jax.jit(lambda k: init_params(networks, k))(key_init), mesh)
+    bank = sharding.replicate(bank, mesh)
     report(f"{len(info.task_names)} tasks in {len(info.env_names)} environments, "
            f"{int(bank.traj_start.shape[0])} trajectories, {int(bank.obs.shape[0])} rows; "
            f"data + parameter initialisation {time.perf_counter() - t0:.1f} s")
     meta = {"config": config_lib.to_dict(cfg), "bank": _bank_meta(info)}
-    logger = _Logger(out / "logs")
+    logger = _Logger(out / "logs", enabled=primary)
     traj_z = None
     try:
         for i, name in enumerate(STAGES):
@@ -185,14 +234,15 @@ def train_copdt(cfg: config_lib.CoPDTConfig, dataset_paths: Sequence[str | os.Pa
                 continue
             stage = make_stage(name, networks, cfg, bank)
             if name == "policy":
-                traj_z = encode_trajectories(networks, params, bank, cfg.prompt.prompt_len)
+                traj_z = sharding.replicate(encode_trajectories(networks, params, bank, cfg.prompt.prompt_len), mesh)
             ck = Checkpointer(out / "checkpoints" / name)
             if name in stages:
+                stage = sharding.shard_stage(stage, mesh, _stage_batch_size(cfg, name), sharding.STAGE_BATCH_FIELDS[name])
                 state = _run_stage(name, stage, params, frozen_inputs(name, params, traj_z), bank,
                                    jax.random.fold_in(key_train, i), ck, {**meta, "stage": name}, logger,
-                                   checkpoint_every, resume, report, progress)
-            else:  # not asked to train: take it from a finished earlier run
-                state = stage.init(params)
+                                   checkpoint_every, resume, report, progress, mesh)
+            else:  # not asked to train: take it from a finished earlier run (onto the current mesh)
+                state = sharding.replicate(stage.init(params), mesh)
                 if ck.latest_step() is None:
                     raise CheckpointError(f"stage {name!r} was not asked for and {ck.directory} has no checkpoint of it")
                 state, _ = ck.restore(state)
@@ -223,8 +273,12 @@ def save_model(directory, cfg, networks, params, bank: TrajectoryBank, info: Ban
     return directory
 
 
-def load_model(directory: str | os.PathLike) -> Model:
-    """Loads a model written by `save_model`; needs nothing else (configuration and layout are inside)."""
+def load_model(directory: str | os.PathLike, mesh=None) -> Model:
+    """Loads a model written by `save_model`; needs nothing else (configuration and layout are inside).
+
+    The arrays are restored replicated on `mesh` (default: all visible devices), whatever device count the
+    model was saved from.
+    """
     ck = Checkpointer(directory, max_to_keep=1, create=False)
     if ck.latest_step() is None:
         raise CheckpointError(f"{directory} holds no CoPDT model (expected the 'model' folder of a training run)")
@@ -236,15 +290,19 @@ def load_model(directory: str | os.PathLike) -> Model:
     tasks = tuple(dsrl_io.TaskConstants(**t) for t in b["tasks"])
     networks = make_copdt_networks(cfg, len(b["env_names"]), b["obs_dim"], b["act_dim"])
     expected = jax.eval_shape(lambda: init_params(networks, jax.random.PRNGKey(0)))
-    state = _restore_as_saved(ck, expected)
+    state = _restore_as_saved(ck, expected, sharding.make_mesh() if mesh is None else mesh)
     return Model(cfg, networks, state["params"], state["deploy"], tasks, tuple(b["env_names"]))
 
 
-def _restore_as_saved(ck: Checkpointer, expected_params) -> dict:
-    """Restores {"params", "deploy"} as saved, checking the params against the configuration's structure."""
+def _restore_as_saved(ck: Checkpointer, expected_params, mesh) -> dict:
+    """Restores {"params", "deploy"} as saved (shapes and dtypes from the checkpoint's metadata) replicated
+    onto `mesh`, checking the params against the configuration's structure."""
     import orbax.checkpoint as ocp
 
-    out = ck._manager.restore(ck.latest_step(), args=ocp.args.Composite(state=ocp.args.StandardRestore()))
+    step = ck.latest_step()
+    saved = ocp.StandardCheckpointHandler().metadata(pathlib.Path(ck.directory) / str(step) / "state")
+    target = jax.tree.map(lambda m: jax.ShapeDtypeStruct(m.shape, m.dtype, sharding=sharding.replicated(mesh)), saved)
+    out = ck._manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(target)))
     state = out["state"]
     if jax.tree.structure(state["params"]) != jax.tree.structure(expected_params):
         raise CheckpointError(f"{ck.directory}: parameters do not match the stored configuration")

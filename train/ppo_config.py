@@ -109,6 +109,15 @@ def _parse_ints(s: str) -> tuple[int, ...]:
     return tuple(int(x) for x in s.split(",") if x)
 
 
+def field_parser(name: str):
+    """The string parser of a PPOLagConfig field (bools, int tuples "64,64", "none" for optional floats)."""
+    fields = {f.name: f for f in dataclasses.fields(PPOLagConfig)}
+    if name not in fields:
+        raise ValueError(f"unknown PPOLagConfig field {name!r}; fields: {sorted(fields)}")
+    kind = type(fields[name].default)
+    return {bool: _parse_bool, tuple: _parse_ints, type(None): _parse_opt_float}.get(kind, kind)
+
+
 def make_arg_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m train.ppo_lagrangian",
@@ -124,7 +133,7 @@ def make_arg_parser() -> argparse.ArgumentParser:
         if f.name == "episode_length":
             continue
         kind = type(f.default)
-        parse = {bool: _parse_bool, tuple: _parse_ints, type(None): _parse_opt_float}.get(kind, kind)
+        parse = field_parser(f.name)
         shown = ",".join(map(str, f.default)) if kind is tuple else f.default
         g.add_argument("--" + f.name.replace("_", "-"), dest=f.name, type=parse, default=None,
                        help=f"(class default {shown})")
@@ -137,4 +146,5 @@ def config_from_args(args: argparse.Namespace, base: PPOLagConfig) -> PPOLagConf
     return dataclasses.replace(base, **overrides)
 
 
-__all__ = ["PRESETS", "PPOLagConfig", "config_from_args", "make_arg_parser", "resolve_task", "task_config"]
+__all__ = ["PRESETS", "PPOLagConfig", "config_from_args", "field_parser", "make_arg_parser", "resolve_task",
+           "task_config"]
