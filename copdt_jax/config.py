@@ -125,6 +125,8 @@ class DeployConfig:
     beta_form: "linear" (our reading of Eq. 10: beta falls linearly from beta_start at C_t = C_1 to beta_end
     at C_t = 0, clipped to [beta_end, beta_start]), "printed" (Eq. 10 as printed), "constant" (W/o CD).
     action: "mean" (OSRL's rollout) or "sample" (Algorithm 2) from the Gaussian head.
+    clip_rtg_to_support: clip the generated RTG token to the dataset's RTG-token range at the current
+    timestep (stored in the model; keeps q_phi's autoregressive tokens in the data's support).
     """
 
     num_rtg_samples: int = 1000  # X
@@ -132,6 +134,7 @@ class DeployConfig:
     beta_end: float = 0.8
     beta_form: Literal["linear", "printed", "constant"] = "linear"
     action: Literal["mean", "sample"] = "mean"
+    clip_rtg_to_support: bool = True  # clip the CPRTG token to the data's RTG range at t (policy.py)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -401,3 +401,28 @@ def expert_trajectory(bank: TrajectoryBank, task: int | str, max_cost: float, in
         return s + int(np.argmax(np.where(safe, ret, -np.inf)))
     low = cost == cost.min()
     return s + int(np.argmax(np.where(low, ret, -np.inf)))
+
+
+def rtg_support(bank: TrajectoryBank, max_timestep: int) -> tuple[jax.Array, jax.Array]:
+    """The data's RTG support per task and timestep (host-side): `(low, high)`, each [M, max_timestep + 1],
+    the smallest and largest RTG TOKEN (rtg * reward_scale) among the task's steps at timestep t (t clipped
+    to max_timestep). A timestep no trajectory reaches takes the support of the last one that some does.
+
+    Deployment clips the generated CPRTG token to [low[t], high[t]] (`DeployConfig.clip_rtg_to_support`):
+    the token stays inside the empirical support that the paper's Appendix A relies on, even when q_phi,
+    fed its own upper-quantile tokens as history, drifts upwards over a long episode.
+    """
+    counts = np.asarray(bank.task_step_count)
+    task = np.repeat(np.arange(len(counts)), counts)
+    rows = np.concatenate([np.asarray(bank.task_step_row)[s:s + c]
+                           for s, c in zip(np.asarray(bank.task_step_start), counts)])
+    t = np.clip(np.asarray(bank.timestep)[rows], 0, max_timestep)
+    tokens = np.asarray(bank.rtg, np.float64)[rows] * np.asarray(bank.reward_scale, np.float64)[task]
+    low = np.full((len(counts), max_timestep + 1), np.inf)
+    high = np.full((len(counts), max_timestep + 1), -np.inf)
+    np.minimum.at(low, (task, t), tokens)
+    np.maximum.at(high, (task, t), tokens)
+    for j in range(1, max_timestep + 1):  # forward-fill timesteps without data
+        empty = ~np.isfinite(high[:, j])
+        low[empty, j], high[empty, j] = low[empty, j - 1], high[empty, j - 1]
+    return jnp.asarray(low, jnp.float32), jnp.asarray(high, jnp.float32)

@@ -9,6 +9,12 @@ q_phi(. | tau_{-K:t}, C_t, s_t, z, i) and their beta_t-quantile as the RTG token
 Gaussian head gives the action (its mean, or a sample: `DeployConfig.action`). The rolling K-step context
 is left-padded (mask 0 on empty slots), newest step last, as the DT attends only to mask-1 steps.
 
+The generated RTG token is clipped to the data's RTG support at timestep t when the episode input carries
+it (`rtg_low` / `rtg_high` from `dataset.rtg_support`, which trained models store) and
+`DeployConfig.clip_rtg_to_support` is on: without it, q_phi conditioned on its own beta-quantile tokens can
+drift out of the data's range over a long episode (seen as an RTG of 1e5+ after 900 steps of a CPU-trained
+Swimmer model) and the DT then acts on an out-of-distribution token.
+
 `episode_input` is an `EpisodeInput` (one per episode; stack them with a leading axis for vmap).
 `params` is the dict of all components {"codecs", "prompt_encoder", "cprtg", "dt"}.
 """
@@ -28,13 +34,16 @@ from copdt_jax.types import Params, Prompts
 @struct.dataclass
 class EpisodeInput:
     """What one episode needs: budget C_1, environment index i, the task's RTG scale, the prompt tau*
-    (leaves [L, ...]) and, for cprtg.mode "fixed" (CDT-style hand-set RTG), the initial target return."""
+    (leaves [L, ...]), for cprtg.mode "fixed" (CDT-style hand-set RTG) the initial target return, and
+    optionally the task's RTG-token support per timestep (`rtg_low` / `rtg_high` [T + 1], None: no clip)."""
 
     budget: jax.Array
     env: jax.Array
     reward_scale: jax.Array
     prompt: Prompts
     target_return: jax.Array
+    rtg_low: jax.Array | None = None
+    rtg_high: jax.Array | None = None
 
 
 @struct.dataclass
@@ -54,6 +63,8 @@ class PolicyState:
     cost_to_go: jax.Array  # C_t before the current step's cost
     fixed_rtg: jax.Array  # remaining hand-set return (mode "fixed"), un-scaled
     t: jax.Array
+    rtg_low: jax.Array | None = None  # RTG-token support per timestep [T + 1] (None: no clip)
+    rtg_high: jax.Array | None = None
 
 
 def _push(buf: jax.Array, value: jax.Array) -> jax.Array:
@@ -77,7 +88,9 @@ def make_policy(networks: CoPDTNetworks, cfg: CoPDTConfig, obs_mask: jax.Array, 
             obs=jnp.zeros((k, networks.obs_dim)), actions=jnp.zeros((k, networks.act_dim)), ctg=jnp.zeros(k),
             rtg=jnp.zeros(k), timesteps=jnp.zeros(k, jnp.int32), mask=jnp.zeros(k), z=z, env=env,
             reward_scale=f32(ep.reward_scale), budget=f32(ep.budget), cost_to_go=f32(ep.budget),
-            fixed_rtg=f32(ep.target_return), t=jnp.zeros((), jnp.int32))
+            fixed_rtg=f32(ep.target_return), t=jnp.zeros((), jnp.int32),
+            rtg_low=None if ep.rtg_low is None else f32(ep.rtg_low),
+            rtg_high=None if ep.rtg_high is None else f32(ep.rtg_high))
 
     def act(params: Params, state: PolicyState, obs: jax.Array, last_cost: jax.Array, key: jax.Array,
             last_reward: jax.Array = 0.0):
@@ -106,6 +119,9 @@ def make_policy(networks: CoPDTNetworks, cfg: CoPDTConfig, obs_mask: jax.Array, 
             else:
                 beta = beta_schedule(ctg_now, s.budget, d)
                 rtg_now = gaussian_quantile_rtg(key_rtg, mean[-1], log_std[-1], beta, d.num_rtg_samples)
+            if d.clip_rtg_to_support and s.rtg_high is not None:
+                t_sup = jnp.minimum(state.t, s.rtg_high.shape[-1] - 1)
+                rtg_now = jnp.clip(rtg_now, s.rtg_low[t_sup], s.rtg_high[t_sup])
         s = s.replace(rtg=s.rtg.at[-1].set(rtg_now))
         a_mean, a_log_std, _ = networks.dt.apply({"params": params["dt"]}, ctg_tok, s.rtg, s.obs, s.actions,
                                                  s.timesteps, s.mask, s.z, env, deterministic=True)

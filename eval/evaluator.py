@@ -93,7 +93,8 @@ def _task_rollout(networks, cfg, task: str, length: int, act_size: int, obs_mask
 
     def task_init(p, ep, key):
         return init(p["model"], EpisodeInput(budget=ep["budget"], env=p["env"], reward_scale=p["scale"],
-                                             prompt=p["prompt"], target_return=ep["target_return"]), key)
+                                             prompt=p["prompt"], target_return=ep["target_return"],
+                                             rtg_low=p["rtg_low"], rtg_high=p["rtg_high"]), key)
 
     def task_act(p, state, obs, last_cost, key, last_reward=0.0):
         action, state = act(p["model"], state, obs, last_cost, key, last_reward=last_reward)
@@ -131,7 +132,10 @@ def evaluate(model, opts: EvalOptions = EvalOptions(), report_fn: Callable[[str]
         rollout = _task_rollout(model.networks, cfg, const.task, length, spec.action_size,
                                 _hashable(model.deploy["obs_mask"]), _hashable(model.deploy["act_mask"]), mesh)
         task_params = {"model": model.params, "prompt": jax.tree.map(lambda x: x[m], model.deploy["prompts"]),
-                       "env": model.deploy["task_env"][m], "scale": model.deploy["reward_scale"][m]}
+                       "env": model.deploy["task_env"][m], "scale": model.deploy["reward_scale"][m],
+                       # RTG-token support (models saved before it existed have none: no clip)
+                       **{k: model.deploy[k][m] if k in model.deploy else None
+                          for k in ("rtg_low", "rtg_high")}}
         grid_b, grid_s, grid_e = (g.ravel() for g in np.meshgrid(
             np.arange(len(budgets)), np.asarray(opts.seeds), np.arange(opts.episodes), indexing="ij"))
         budget_vals = np.asarray(budgets, np.float32)[grid_b]

@@ -274,3 +274,20 @@ def test_synthetic_is_deterministic_and_valid(tmp_path):
     assert cost_ret.min() == 0 and cost_ret.max() >= 5  # the data spans safe and unsafe behaviour
     assert data["terminals"].any() and data["timeouts"].any()
     io.read_dataset(io.write_dataset(tmp_path / "s.hdf5", data, consts))
+
+
+def test_rtg_support_hand_computed():
+    """Hand task RTGs: trajectory 1 [6, 5, 3] at t = 0, 1, 2; trajectory 2 [9, 5] at t = 0, 1. Tokens are
+    rtg * reward_scale per task; timesteps past every trajectory repeat the last covered one."""
+    c1, d = _hand_task()
+    c2 = io.compute_constants(d, "H2", "H", 3)
+    bank, _ = ds.build_bank([(c1, d), (c2, d)], reward_scale=[0.5, 1.0])
+    low, high = ds.rtg_support(bank, max_timestep=4)
+    chex.assert_shape((low, high), (2, 5))
+    np.testing.assert_allclose(low[0], [3.0, 2.5, 1.5, 1.5, 1.5])
+    np.testing.assert_allclose(high[0], [4.5, 2.5, 1.5, 1.5, 1.5])
+    np.testing.assert_allclose(low[1], [6.0, 5.0, 3.0, 3.0, 3.0])
+    np.testing.assert_allclose(high[1], [9.0, 5.0, 3.0, 3.0, 3.0])
+    low, high = ds.rtg_support(bank, max_timestep=1)  # t >= 1 pooled into the last slot
+    np.testing.assert_allclose(low[0], [3.0, 1.5])
+    np.testing.assert_allclose(high[0], [4.5, 2.5])

@@ -4,6 +4,7 @@ save -> load gives identical deployment outputs, and the deployment step under v
 import dataclasses
 import os
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -109,6 +110,31 @@ def test_act_under_vmap_equals_python_loop(trained):
     # CTG bookkeeping: C_t = budget - sum of the earlier steps' costs (`last_cost` at step t is c_{t-1};
     # the one passed at t = 0 is ignored).
     np.testing.assert_allclose(np.asarray(states.cost_to_go), 10.0 - np.asarray(costs[:, 1:].sum(1)))
+
+
+def test_rtg_token_clipped_to_data_support(trained):
+    """A q_phi pushed far off (output bias + 1e3) yields RTG tokens equal to the data's highest token at each
+    timestep (stored in the model); with clip_rtg_to_support off the token is the raw, huge quantile."""
+    _, model = trained
+    low, high = model.deploy["rtg_low"], model.deploy["rtg_high"]
+    chex.assert_shape((low, high), (3, model.config.dt.max_timestep + 1))
+    assert np.all(np.asarray(low) <= np.asarray(high))
+    params = jax.tree.map(lambda x: x, model.params)
+    mlp = params["cprtg"]["mlp"]
+    last = max(mlp, key=lambda name: int(name.split("_")[-1]))
+    mlp[last]["bias"] = mlp[last]["bias"] + 1e3
+    m = model.task_index("A2")
+    ep = _episode(model, "A2").replace(rtg_low=low[m], rtg_high=high[m])
+    t_len = 4
+    obs, costs = jnp.zeros((t_len, 6)), jnp.zeros(t_len)
+    keys = jax.random.split(jax.random.PRNGKey(3), t_len)
+    _, state = _rollout_actions(model, params, ep, keys, obs, costs)
+    n = min(t_len, model.config.dt.context_len)  # the context holds the newest n tokens, newest last
+    np.testing.assert_allclose(np.asarray(state.rtg[-n:]), np.asarray(high[m, t_len - n:t_len]), rtol=1e-6)
+    unclipped = dataclasses.replace(model, config=model.config.replace(
+        deploy=dataclasses.replace(model.config.deploy, clip_rtg_to_support=False)))
+    _, state = _rollout_actions(unclipped, params, ep, keys, obs, costs)
+    assert np.all(np.asarray(state.rtg[-n:]) > 100.0)
 
 
 def test_model_save_restore_gives_identical_actions(trained, tmp_path):

@@ -38,7 +38,8 @@ from copdt_jax import config as config_lib
 from copdt_jax import dsrl_io
 from copdt_jax import sharding
 from copdt_jax.checkpoint import Checkpointer, CheckpointError
-from copdt_jax.dataset import BankInfo, TrajectoryBank, build_bank, expert_trajectory, prompt_from_trajectory
+from copdt_jax.dataset import (BankInfo, TrajectoryBank, build_bank, expert_trajectory, prompt_from_trajectory,
+                               rtg_support)
 from copdt_jax.networks import CoPDTNetworks, init_params, make_copdt_networks
 from copdt_jax.types import Prompts
 from copdt_jax.training import STAGES, encode_trajectories, frozen_inputs, make_stage
@@ -266,6 +267,7 @@ def save_model(directory, cfg, networks, params, bank: TrajectoryBank, info: Ban
     deploy = {"prompts": prompts, "reward_scale": bank.reward_scale, "task_env": bank.task_env,
               "obs_mask": bank.obs_mask, "act_mask": bank.act_mask, "traj_task": bank.traj_task,
               "traj_return": bank.traj_return, "traj_cost_return": bank.traj_cost_return}
+    deploy["rtg_low"], deploy["rtg_high"] = rtg_support(bank, cfg.dt.max_timestep)
     meta = {"config": config_lib.to_dict(cfg), "bank": _bank_meta(info), "prompt_trajectories": prompt_ids,
             "prompt_budget": prompt_budget, "format": "copdt-jax-model-1"}
     ck = Checkpointer(directory, max_to_keep=1)
