@@ -165,7 +165,7 @@ def test_reset_noise():
     assert 0 < np.abs(dq).max() <= 5e-3 and 0 < np.abs(dv).max() <= 5e-3  # U(+-5e-3) for both
 
 
-@pytest.mark.parametrize("robot", ["Hopper", "Ant"])
+@pytest.mark.parametrize("robot", ["Hopper", pytest.param("Ant", marks=pytest.mark.slow)])
 def test_brax_training_wrappers_and_vmap_match_single_steps(robot):
     name = f"{robot}VelocityV1"
     env, reset, step = _compiled(name)

@@ -6,7 +6,7 @@ Reference: safety-gymnasium 1.0.0 on gymnasium 0.28.1 and mujoco 2.3.3, installe
 tests/velocity_reference_runner.py. Per robot (V1 task), from the same initial qpos/qvel and actions:
 
 1. float64 (in a subprocess with JAX_ENABLE_X64=1, tests/velocity_mjx_runner.py), the first 25 env steps of
-   a random-action episode, all five robots, the Ant included: obs and reward within rtol 1e-7 / atol 1e-8
+   a random-action episode, all five robots (Ant and Hopper by default, the others with --slow): obs and reward within rtol 1e-7 / atol 1e-8
    (we see ~1e-12), cost and termination equal.
    Actions U(-1.2, 1.2): out-of-range entries check the clipping and the control cost of the raw action.
 2. float32 (what training runs), the first 10 steps of the same episode: rtol 1e-3 / atol 2e-4
@@ -165,7 +165,12 @@ def run_ours_float64(workdir, task, qpos0, qvel0, actions):
         return {k: f[k] for k in f.files}
 
 
-@pytest.mark.parametrize("robot", ROBOTS)
+# float64 in a fresh process compiles each model again (40-80 s on 2 cores): Ant (contacts) and Hopper by
+# default, the other three with --slow.
+F64_DEFAULT = ("Ant", "Hopper")
+
+
+@pytest.mark.parametrize("robot", [r if r in F64_DEFAULT else pytest.param(r, marks=pytest.mark.slow) for r in ROBOTS])
 def test_float64_steps_match_reference(robot, workdir):
     _, qpos0, qvel0, actions, ref, _ = _runs(robot, workdir)
     ours = run_ours_float64(workdir, f"{robot}VelocityV1", qpos0[:1], qvel0[:1], actions[:1, :F64_STEPS])
