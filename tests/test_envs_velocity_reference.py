@@ -35,6 +35,7 @@ import pytest
 
 import envs
 from envs import velocity
+from velocity_mjx_runner import run_episodes
 
 REF_PYTHON = os.environ.get("SAFETY_GYM_REF_PYTHON", "/tmp/sg-ref/bin/python")
 RUNNER = pathlib.Path(__file__).with_name("velocity_reference_runner.py")
@@ -84,26 +85,6 @@ def run_reference(workdir, env_id, qpos0, qvel0, actions):
         return {k: f[k] for k in f.files}
 
 
-def run_ours(env, step, states, actions, max_steps=HORIZON):
-    """Episodes of our env from given start states, until termination or max_steps, as the runner's arrays."""
-    n = len(states)
-    obs = np.full((n, max_steps + 1, env.observation_size), np.nan)
-    out = {k: np.full((n, max_steps), np.nan) for k in ("reward", "cost", "terminated", "velocity")}
-    length = np.zeros(n, dtype=np.int64)
-    for e, state in enumerate(states):
-        obs[e, 0] = env._get_obs(state.pipeline_state)
-        dtype = state.obs.dtype
-        for t in range(max_steps):
-            state = step(state, jnp.asarray(actions[e, t], dtype))
-            obs[e, t + 1] = state.obs
-            out["reward"][e, t], out["cost"][e, t] = state.reward, state.info["cost"]
-            out["terminated"][e, t], out["velocity"][e, t] = state.done, state.metrics["velocity"]
-            length[e] = t + 1
-            if float(state.done):
-                break
-    return dict(obs=obs, length=length, **out)
-
-
 def _qpos_qvel(states):
     return (np.stack([np.asarray(s.pipeline_state.qpos, np.float64) for s in states]),
             np.stack([np.asarray(s.pipeline_state.qvel, np.float64) for s in states]))
@@ -134,7 +115,7 @@ def _runs(robot, workdir):
             ref["velocity"] = np.hypot(ref["x_velocity"], ref["y_velocity"])
         else:
             ref["velocity"] = ref["x_velocity"]
-        ours = run_ours(env, jax.jit(env.step), states, actions)
+        ours = run_episodes(env, jax.jit(env.step), states, actions)
         _RUNS[robot] = (env, qpos0, qvel0, actions, ref, ours)
     return _RUNS[robot]
 
@@ -255,6 +236,6 @@ def test_swimmer_v0_planar_cost_matches_reference(workdir):
     qpos0, qvel0 = _qpos_qvel([state])
     actions = np.random.default_rng(7).uniform(-1, 1, (1, F32_STEPS, env.action_size))
     ref = run_reference(workdir, "SafetySwimmerVelocity-v0", qpos0, qvel0, actions)
-    ours = run_ours(env, jax.jit(env.step), [state], actions, max_steps=F32_STEPS)
+    ours = run_episodes(env, jax.jit(env.step), [state], actions, max_steps=F32_STEPS)
     _assert_steps_match(ours, ref, F32_STEPS, rtol=1e-3, atol=2e-4)
     assert ref["cost"][0].sum() > 0 and (ref["x_velocity"][0] < env.cost_threshold).any()

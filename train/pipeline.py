@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import functools
 import json
 import os
 import pathlib
@@ -177,7 +178,8 @@ def _active_stages(cfg: config_lib.CoPDTConfig) -> list[str]:
 
 
 def _stage_batch_size(cfg: config_lib.CoPDTConfig, name: str) -> int:
-    return {"codecs": cfg.codec.batch_size, "prompt": cfg.prompt.batch_size, "policy": cfg.dt.batch_size}[name]
+    """The per-task batch size of a stage, read from its field in `sharding.STAGE_BATCH_FIELDS`."""
+    return functools.reduce(getattr, sharding.STAGE_BATCH_FIELDS[name].split("."), cfg)
 
 
 def check_batch_sizes(cfg: config_lib.CoPDTConfig, mesh, stages: Sequence[str] = STAGES) -> None:

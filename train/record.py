@@ -42,18 +42,19 @@ from train.snapshots import list_snapshots, load_snapshot
 _STEP_KEYS = ("observations", "next_observations", "actions", "rewards", "costs", "terminals", "timeouts")
 
 
-def make_episode_fn(env, networks: nets.Networks, episode_length: int, obs_clip: float = 10.0):
-    """`episode(actor_params, norm, noise, key) -> dict of [T, ...] arrays + "valid" [T]` for ONE episode."""
-    policy = nets.make_inference_fn(networks, obs_clip)
+def make_recording_episode_fn(env, act, episode_length: int):
+    """`episode(params, key) -> dict of [T, ...] arrays + "valid" [T]` for ONE episode of
+    `act(params, obs, t, key) -> action`: DSRL's step keys, recorded up to and including the first done
+    (later steps are masked by "valid"; the state is frozen there)."""
 
-    def episode(actor_params, norm, noise, key):
+    def episode(params, key):
         key_reset, key_steps = jax.random.split(key)
         state = env.reset(key_reset)
 
         def step(carry, xs):
             state, alive = carry
             key_t, t = xs
-            action = policy(actor_params, norm, state.obs, key_t, noise)
+            action = act(params, state.obs, t, key_t)
             nstate = env.step(state, action)
             term = nstate.done > 0
             out = {"observations": state.obs, "next_observations": nstate.obs, "actions": action,
@@ -67,6 +68,15 @@ def make_episode_fn(env, networks: nets.Networks, episode_length: int, obs_clip:
         return out
 
     return episode
+
+
+def make_episode_fn(env, networks: nets.Networks, episode_length: int, obs_clip: float = 10.0):
+    """`episode(actor_params, norm, noise, key) -> dict of [T, ...] arrays + "valid" [T]` for ONE episode of
+    a behaviour snapshot (with action noise `noise`)."""
+    policy = nets.make_inference_fn(networks, obs_clip)
+    episode = make_recording_episode_fn(
+        env, lambda p, obs, t, key: policy(p[0], p[1], obs, key, p[2]), episode_length)
+    return lambda actor_params, norm, noise, key: episode((actor_params, norm, noise), key)
 
 
 def make_group_rollout(env, networks, episode_length, obs_clip, num_noise, episodes_per_snapshot):

@@ -66,7 +66,7 @@ import numpy as np
 
 from copdt_jax import dsrl_io
 from train.bundle import subsample
-from train.record import _STEP_KEYS, dsrl_env_id, grid_filter
+from train.record import _STEP_KEYS, dsrl_env_id, grid_filter, make_recording_episode_fn
 
 Params = Mapping[str, jax.Array]
 
@@ -287,32 +287,6 @@ def _to_jsonable(x):
 
 
 # ------------------------------------------------------------------------------------------------ rollouts
-def make_scripted_episode_fn(env, act: Callable, episode_length: int):
-    """`episode(params, key) -> dict of [T, ...] arrays + "valid" [T]` for ONE episode (as `train.record`)."""
-
-    def episode(params, key):
-        key_reset, key_steps = jax.random.split(key)
-        state = env.reset(key_reset)
-
-        def step(carry, xs):
-            state, alive = carry
-            key_t, t = xs
-            action = act(params, state.obs, t, key_t)
-            nstate = env.step(state, action)
-            term = nstate.done > 0
-            out = {"observations": state.obs, "next_observations": nstate.obs, "actions": action,
-                   "rewards": nstate.reward, "costs": nstate.info["cost"], "terminals": term,
-                   "timeouts": ~term & (t == episode_length - 1), "valid": alive}
-            state = jax.tree.map(lambda n, o: jnp.where(alive, n, o), nstate, state)
-            return (state, alive & ~term), out
-
-        xs = (jax.random.split(key_steps, episode_length), jnp.arange(episode_length))
-        _, out = jax.lax.scan(step, (state, jnp.array(True)), xs)
-        return out
-
-    return episode
-
-
 def _task(task):
     import envs  # noqa: PLC0415
 
@@ -332,7 +306,7 @@ def rollout_params(task, params: Mapping[str, np.ndarray], *, seed: int = 0, epi
     if keys is None:
         keys = np.asarray(jax.vmap(lambda e: jax.random.fold_in(jax.random.PRNGKey(seed), e))(jnp.arange(n)))
     batch = max(1, min(batch, n))
-    run = jax.jit(jax.vmap(make_scripted_episode_fn(env, gen.act, T)))
+    run = jax.jit(jax.vmap(make_recording_episode_fn(env, gen.act, T)))
     trajs = []
     for start in range(0, n, batch):
         t0 = time.perf_counter()
