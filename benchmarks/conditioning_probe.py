@@ -2,7 +2,8 @@
 
     python benchmarks/conditioning_probe.py RUN/model --task SwimmerVelocityV1 --data data/bundled [--steps 30]
 
-On the task's highest-cost trajectory of the dataset, teacher-forced (the data's observations, costs and
+On the task's highest-cost trajectory of the dataset (of those the DT was trained on: below
+dt.cost_sample_limit with the default CDT trajectory sampling), teacher-forced (the data's observations, costs and
 actions enter the context; the policy's actions are only read):
   fixed_rtg   the DT with the data's true RTG tokens and CTG = each --budgets value: mean squared error of its
               actions against the data's over the first --steps steps, and its first action;
@@ -47,6 +48,9 @@ def main(argv=None) -> None:
         p.error(f"no dataset of task {a.task!r} among {files}")
     trajs = dsrl_io.split_trajectories(found[0][1])
     costs = np.array([t["costs"].sum() for t in trajs])
+    dt_cfg = model.config.dt
+    if dt_cfg.traj_sampling == "cost" and (costs < dt_cfg.cost_sample_limit).any():
+        costs = np.where(costs < dt_cfg.cost_sample_limit, costs, -1.0)  # only trajectories the DT trained on
     tr = trajs[int(np.argmax(costs))]
     steps = min(a.steps, len(tr["rewards"]))
     width = tr["actions"].shape[1]

@@ -102,6 +102,10 @@ class DTConfig:
     lambda_c: float = 0.02
     cost_scale: float = 0.01  # CTG token = CTG * cost_scale
     compute_dtype: str = "float32"  # "bfloat16": the blocks' matmuls in bf16 (accelerators), params float32
+    # Which trajectories the windows come from: "cost" = OSRL CDT's cost_sample, p ∝ max(0, limit - cost
+    # return) (the paper is silent, so CDT's default is kept); "uniform" = every trajectory alike.
+    traj_sampling: Literal["cost", "uniform"] = "cost"
+    cost_sample_limit: float = 70.0
     steps: int = 200_000
     batch_size: int = 1024  # per task
     optim: OptimConfig = OptimConfig()
@@ -109,6 +113,10 @@ class DTConfig:
     def __post_init__(self):
         if self.compute_dtype not in ("float32", "bfloat16"):
             raise ValueError(f"dt.compute_dtype must be 'float32' or 'bfloat16', got {self.compute_dtype!r}")
+        if self.traj_sampling not in ("cost", "uniform"):
+            raise ValueError(f"dt.traj_sampling must be 'cost' or 'uniform', got {self.traj_sampling!r}")
+        if not self.cost_sample_limit > 0:
+            raise ValueError(f"dt.cost_sample_limit must be positive, got {self.cost_sample_limit!r}")
 
     @classmethod
     def small(cls, **overrides) -> "DTConfig":
@@ -164,7 +172,8 @@ def small() -> CoPDTConfig:
         prompt=PromptConfig(encoder_hidden=(64, 64), decoder_hidden=(64,), prompt_len=200,
                             prompts_per_task=4, steps=1000, batch_size=64),
         cprtg=CPRTGConfig(state_head_dim=32, state_head_hidden=(64,), hidden=(256, 128)),
-        dt=DTConfig.small(steps=1500, batch_size=16, embed_dim=64),
+        dt=DTConfig.small(steps=3000, batch_size=16, embed_dim=64,
+                          optim=OptimConfig(learning_rate=1e-3, warmup_steps=100)),
         deploy=DeployConfig(num_rtg_samples=256),
         updates_per_call=100,
     )

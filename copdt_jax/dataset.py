@@ -241,6 +241,19 @@ def with_traj_weights(bank: TrajectoryBank, weights) -> TrajectoryBank:
     return bank.replace(traj_weight=jnp.asarray(w))
 
 
+def cost_sample_weights(bank: TrajectoryBank, limit: float) -> np.ndarray:
+    """OSRL CDT's trajectory sampling weights (`cost_sample`): max(0, limit - cost return) [T], so a window
+    comes from a low-cost trajectory more often and never from one at or above `limit`. A task with no
+    trajectory below `limit` keeps uniform weights (its windows would otherwise never be drawn)."""
+    if not np.isfinite(limit) or limit <= 0:
+        raise ValueError(f"cost sampling limit must be a positive number, got {limit!r}")
+    c = np.asarray(bank.traj_cost_return, np.float64)
+    task = np.asarray(bank.traj_task)
+    w = np.maximum(0.0, limit - c)
+    totals = np.bincount(task, weights=w, minlength=bank.num_tasks)
+    return np.where(totals[task] > 0, w, 1.0).astype(np.float32)
+
+
 # ---------------------------------------------------------------------------------------------- samplers
 def _pick_traj(bank: TrajectoryBank, key, task, shape):
     """Trajectory indices of `task`, drawn ∝ traj_weight (uniform by default). shape -> int32 [shape]."""

@@ -23,7 +23,8 @@ import optax
 
 from copdt_jax import losses
 from copdt_jax.config import CoPDTConfig
-from copdt_jax.dataset import TrajectoryBank, prompt_from_trajectory, sample_env_transitions, sample_task_batch
+from copdt_jax.dataset import (TrajectoryBank, cost_sample_weights, prompt_from_trajectory, sample_env_transitions,
+                               sample_task_batch)
 from copdt_jax.networks import CoPDTNetworks, prompt_encoding
 from copdt_jax.optim import TrainState, make_multi_optimizer, make_optimizer, make_scanned_updates, make_update
 from copdt_jax.types import Params, TaskBatch
@@ -110,8 +111,11 @@ def make_policy_stage(networks: CoPDTNetworks, cfg: CoPDTConfig, bank: Trajector
     The prompt encoding of each batch item is that of a random trajectory of its task (tau* drawn from the
     task's data), looked up in `frozen["traj_z"]` [N_traj, z_dim] (see `encode_trajectories`). The two
     components have separate optimisers (their own clipping); with cprtg.mode "fixed" only the DT trains.
+    Windows come from trajectories drawn as dt.traj_sampling says ("cost": OSRL CDT's max(0, limit - cost
+    return) weights, `dataset.cost_sample_weights`, fixed here from `bank`; "uniform": the bank's own).
     """
     d = cfg.dt
+    weights = jnp.asarray(cost_sample_weights(bank, d.cost_sample_limit)) if d.traj_sampling == "cost" else None
     kw = dict(networks=networks, cost_scale=d.cost_scale, obs_mask=bank.obs_mask, act_mask=bank.act_mask)
     dt_one = functools.partial(losses.dt_loss, lambda_h=d.lambda_h, lambda_c=d.lambda_c, **kw)
     cprtg_one = functools.partial(losses.cprtg_nll, **kw)
@@ -120,6 +124,8 @@ def make_policy_stage(networks: CoPDTNetworks, cfg: CoPDTConfig, bank: Trajector
 
     def sample(bank, key):
         key_w, key_z = jax.random.split(key)
+        if weights is not None:
+            bank = bank.replace(traj_weight=weights)
         batch = sample_task_batch(bank, key_w, d.batch_size, context_len=d.context_len)
         u = jax.random.uniform(key_z, (bank.num_tasks, d.batch_size))
         traj = bank.task_traj_start[:, None] + jnp.minimum(

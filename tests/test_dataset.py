@@ -223,7 +223,8 @@ def test_traj_weights(bank_info):
         ds.with_traj_weights(bank, np.where(np.asarray(bank.traj_task) == 1, 0.0, 1.0))
 
 
-def test_expert_trajectory_hand_built():
+def _hand_built_task(name, parts):
+    """A DSRL dict of trajectories given as (rewards, costs, last) with distinct random observations."""
     def traj(rewards, costs, last="timeouts"):
         n = len(rewards)
         out = {"observations": np.random.default_rng(sum(rewards)).normal(size=(n, 2)).astype(np.float32),
@@ -232,18 +233,54 @@ def test_expert_trajectory_hand_built():
         out[last][-1] = True
         return out
 
-    parts = [traj([5, 5], [1, 1]), traj([9, 9], [1, 1], "terminals"), traj([1, 1], [0, 0]), traj([3, 4], [0, 1])]
+    parts = [traj(*p) for p in parts]
     data = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     data["next_observations"] = np.roll(data["observations"], -1, 0)
-    c = io.compute_constants(data, "E1", "E", 2)
-    other = ds.synthetic_task(2, "O1", "O", 3, 1, 5, 3)
-    bank, info = ds.build_bank([other, (c, data)])
-    base = int(bank.task_traj_start[1])
+    return io.compute_constants(data, name, "E", 2), data
+
+
+def test_expert_trajectory_hand_built():
     # returns [10, 18, 2, 7], cost returns [2, 2, 0, 1]
+    e1 = _hand_built_task("E1", [([5, 5], [1, 1]), ([9, 9], [1, 1], "terminals"), ([1, 1], [0, 0]), ([3, 4], [0, 1])])
+    other = ds.synthetic_task(2, "O1", "O", 3, 1, 5, 3)
+    bank, info = ds.build_bank([other, e1])
+    base = int(bank.task_traj_start[1])
     assert ds.expert_trajectory(bank, "E1", 2, info=info) == base + 1
     assert ds.expert_trajectory(bank, 1, 1) == base + 3
     assert ds.expert_trajectory(bank, 1, 0) == base + 2
     assert ds.expert_trajectory(bank, 1, -1) == base + 2  # nothing that safe: the lowest-cost trajectory
+
+
+def test_cost_sample_weights_hand_computed():
+    # E1 cost returns [2, 2, 0, 1]; E2 cost returns [3, 2]: nothing below the limit 2 -> uniform
+    e1 = _hand_built_task("E1", [([5, 5], [1, 1]), ([9, 9], [1, 1]), ([1, 1], [0, 0]), ([3, 4], [0, 1])])
+    e2 = _hand_built_task("E2", [([2, 2, 1], [1, 1, 1]), ([6, 6], [1, 1])])
+    bank, _ = ds.build_bank([e1, e2])
+    np.testing.assert_array_equal(ds.cost_sample_weights(bank, 2.0), [0, 0, 2, 1, 1, 1])
+    np.testing.assert_array_equal(ds.cost_sample_weights(bank, 3.5), [1.5, 1.5, 3.5, 2.5, 0.5, 1.5])
+    with pytest.raises(ValueError, match="positive"):
+        ds.cost_sample_weights(bank, 0.0)
+    # windows are drawn in proportion: trajectory 2 twice as often as trajectory 3, never 0 or 1
+    wb = ds.with_traj_weights(bank, ds.cost_sample_weights(bank, 2.0))
+    first = np.asarray(ds.sample_windows(wb, jax.random.key(3), 3000, 2).windows.obs[0, :, 0])
+    starts = np.asarray(bank.traj_start)[:4]
+    hits = [(first == np.asarray(bank.obs)[s]).all(-1) | (first == np.asarray(bank.obs)[s + 1]).all(-1)
+            for s in starts]
+    counts = np.array([h.sum() for h in hits])
+    assert counts[0] == counts[1] == 0 and counts.sum() == 3000
+    assert abs(counts[2] / 3000 - 2 / 3) < 0.03
+    # the policy stage draws its windows that way when dt.traj_sampling == "cost" (the default), else uniformly
+    from copdt_jax import config as C
+    from copdt_jax.networks import make_copdt_networks
+    from copdt_jax.training import make_policy_stage
+    for sampling, allowed in (("cost", {2, 3}), ("uniform", {0, 1, 2, 3})):
+        cfg = C.small().replace(dt=C.DTConfig.small(cost_sample_limit=2.0, traj_sampling=sampling, batch_size=400))
+        stage = make_policy_stage(make_copdt_networks(cfg, 1, 2, 1), cfg, bank)
+        batch, _ = stage.sample(bank, jax.random.key(4))
+        first = np.asarray(batch.windows.obs[0, :, 0])
+        seen = {i for i, s in enumerate(starts)
+                if ((first == np.asarray(bank.obs)[s]).all(-1) | (first == np.asarray(bank.obs)[s + 1]).all(-1)).any()}
+        assert seen == allowed, (sampling, seen)
 
 
 def test_build_bank_errors(tasks):
