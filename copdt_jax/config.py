@@ -14,6 +14,7 @@ static arguments. Variants (Table 11 ablations and DT baselines) are switches on
 | W/o CD       | deploy.beta_form = "constant" (beta_t = beta_end)      |
 | Small DT     | dt = DTConfig.small()                                   |
 | MTCDT        | prompt.mode = "none", cprtg.mode = "fixed"              |
+| Prompt-CDT   | prompt.mode = "segment", cprtg.mode = "fixed"           |
 """
 
 from __future__ import annotations
@@ -50,11 +51,13 @@ class CodecConfig:
 class PromptConfig:
     """Constraint prioritized prompt encoder p_e = (p_s, p_u) and decoders f_s, f_r, f_c (Eq. 5, Eq. 6).
 
-    mode: "prioritized" (CoPDT, Eq. 5), "simple" (one MLP over (s, a, r, c): Simp PE), "none" (z = 0: W/o PE).
+    mode: "prioritized" (CoPDT, Eq. 5), "simple" (one MLP over (s, a, r, c): Simp PE), "none" (z = 0: W/o PE),
+    "segment" (Prompt-CDT: no encoder; the DT reads the first K = dt.context_len steps of tau* as prefix
+    tokens; needs cprtg.mode "fixed", since q_phi conditions on a z).
     prompt_len: steps of tau* fed to p_e (a window of that length; the whole trajectory if it is shorter).
     """
 
-    mode: Literal["prioritized", "simple", "none"] = "prioritized"
+    mode: Literal["prioritized", "simple", "none", "segment"] = "prioritized"
     z_dim: int = 16
     encoder_hidden: tuple[int, ...] = (256, 256, 256)
     decoder_hidden: tuple[int, ...] = (128, 128)
@@ -63,6 +66,11 @@ class PromptConfig:
     steps: int = 100_000
     batch_size: int = 2048  # per task
     optim: OptimConfig = OptimConfig(grad_clip=1.0)
+
+    @property
+    def has_encoder(self) -> bool:
+        """Whether p_e exists (and the prompt stage trains it)."""
+        return self.mode in ("prioritized", "simple")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -155,6 +163,16 @@ class CoPDTConfig:
     updates_per_call: int = 100  # updates run inside one jitted lax.scan
     seed: int = 0
 
+    def __post_init__(self):
+        if self.prompt.mode not in ("prioritized", "simple", "none", "segment"):
+            raise ValueError(f"prompt.mode must be prioritized, simple, none or segment, got {self.prompt.mode!r}")
+        if self.prompt.mode == "segment":
+            if self.cprtg.mode != "fixed":
+                raise ValueError("prompt.mode 'segment' (Prompt-CDT) needs cprtg.mode 'fixed': q_phi conditions on z")
+            if self.prompt.prompt_len < self.dt.context_len:
+                raise ValueError(f"prompt.mode 'segment' needs prompt.prompt_len >= dt.context_len "
+                                 f"({self.prompt.prompt_len} < {self.dt.context_len})")
+
     def replace(self, **changes) -> "CoPDTConfig":
         return dataclasses.replace(self, **changes)
 
@@ -182,22 +200,25 @@ def small() -> CoPDTConfig:
 PRESETS = {"paper": paper, "quick": small, "small": small}
 
 
+_r = dataclasses.replace
+VARIANTS = {  # name -> the switch it sets (module docstring's table)
+    "copdt": lambda c: c,
+    "wo_pe": lambda c: _r(c, prompt=_r(c.prompt, mode="none")),
+    "simp_pe": lambda c: _r(c, prompt=_r(c.prompt, mode="simple")),
+    "wo_cp": lambda c: _r(c, cprtg=_r(c.cprtg, mode="fixed")),
+    "det_cp": lambda c: _r(c, cprtg=_r(c.cprtg, mode="deterministic")),
+    "wo_cd": lambda c: _r(c, deploy=_r(c.deploy, beta_form="constant")),
+    "small_dt": lambda c: _r(c, dt=DTConfig.small(steps=c.dt.steps, batch_size=c.dt.batch_size)),
+    "mtcdt": lambda c: _r(c, prompt=_r(c.prompt, mode="none"), cprtg=_r(c.cprtg, mode="fixed")),
+    "prompt_cdt": lambda c: _r(c, prompt=_r(c.prompt, mode="segment"), cprtg=_r(c.cprtg, mode="fixed")),
+}
+
+
 def variant(cfg: CoPDTConfig, name: str) -> CoPDTConfig:
-    """Applies one of the paper's variants (module docstring) to `cfg`."""
-    r = dataclasses.replace
-    table = {
-        "copdt": lambda c: c,
-        "wo_pe": lambda c: r(c, prompt=r(c.prompt, mode="none")),
-        "simp_pe": lambda c: r(c, prompt=r(c.prompt, mode="simple")),
-        "wo_cp": lambda c: r(c, cprtg=r(c.cprtg, mode="fixed")),
-        "det_cp": lambda c: r(c, cprtg=r(c.cprtg, mode="deterministic")),
-        "wo_cd": lambda c: r(c, deploy=r(c.deploy, beta_form="constant")),
-        "small_dt": lambda c: r(c, dt=DTConfig.small(steps=c.dt.steps, batch_size=c.dt.batch_size)),
-        "mtcdt": lambda c: r(c, prompt=r(c.prompt, mode="none"), cprtg=r(c.cprtg, mode="fixed")),
-    }
-    if name not in table:
-        raise ValueError(f"unknown variant {name!r}; choose from {sorted(table)}")
-    return table[name](cfg)
+    """Applies one of the paper's variants (`VARIANTS`, module docstring) to `cfg`."""
+    if name not in VARIANTS:
+        raise ValueError(f"unknown variant {name!r}; choose from {sorted(VARIANTS)}")
+    return VARIANTS[name](cfg)
 
 
 def to_dict(cfg: CoPDTConfig) -> dict:

@@ -88,17 +88,19 @@ def _batch_z(networks: CoPDTNetworks, frozen: Params, encoder_params: Params, ba
              obs_mask, act_mask) -> jax.Array:
     """z for each of the B batch items [B, z_dim]: the batch's precomputed `z` [B, z_dim] if set (p_e frozen),
     else p_e of the task's P prompts, shared round-robin (item i uses prompt i mod P). Zeros in prompt mode
-    "none" or when the batch carries neither."""
-    if networks.prompt_encoder.mode == "none":
+    "none" or when the batch carries neither. In mode "segment" (Prompt-CDT) the "z" of an item is its
+    K-step prompt segment (`prompt_encoding`), a `Prompts` with leaves [B, K, ...]."""
+    mode = networks.prompt_encoder.mode
+    if mode == "none" or (mode != "segment" and batch.z is None and batch.prompts is None):
         return jnp.zeros((b, networks.z_dim), jnp.float32)
     if batch.z is not None:
-        return jnp.broadcast_to(batch.z, (b, networks.z_dim))
+        return jax.tree.map(lambda x: jnp.broadcast_to(x, (b, *x.shape[1:])), batch.z)
     if batch.prompts is None:
-        return jnp.zeros((b, networks.z_dim), jnp.float32)
+        raise ValueError("prompt mode 'segment' needs the batch's prompts (or precomputed segments as batch.z)")
     pr = batch.prompts
     om, am = _mask_row(obs_mask, batch.env, pr.obs.shape[-1]), _mask_row(act_mask, batch.env, pr.actions.shape[-1])
     z = prompt_encoding(networks, frozen["codecs"], encoder_params, pr, batch.env, om, am)  # [P, z_dim]
-    return z[jnp.arange(b) % z.shape[0]]
+    return jax.tree.map(lambda x: x[jnp.arange(b) % x.shape[0]], z)
 
 
 def prompt_loss(params: Params, batch: TaskBatch, key: PRNGKey, *, networks: CoPDTNetworks, frozen: Params,

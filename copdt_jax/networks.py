@@ -80,16 +80,17 @@ class PromptEncoder(nn.Module):
     mode "prioritized": x_t = (es_t, ea_t, r_t) goes through p_s if c_t = 0 and p_u if c_t > 0 (both MLPs
     are evaluated and `where` routes, so a sub-encoder gets zero gradient from steps it did not take);
     z = mean of the routed outputs over valid steps (mask). "simple" (Simp PE): one MLP p over
-    (es, ea, r, c). "none" (W/o PE): z = 0, no params.
+    (es, ea, r, c). "none" (W/o PE): z = 0, no params. "segment" (Prompt-CDT): no encoder and no params;
+    the DT reads the prompt's first K steps as tokens instead (`prompt_encoding`).
     """
 
-    mode: Literal["prioritized", "simple", "none"] = "prioritized"
+    mode: Literal["prioritized", "simple", "none", "segment"] = "prioritized"
     z_dim: int = 16
     hidden: tuple[int, ...] = (256, 256, 256)
 
     @nn.compact
     def __call__(self, es, ea, rewards, costs, mask):
-        if self.mode == "none":
+        if self.mode in ("none", "segment"):
             return jnp.zeros(es.shape[:-2] + (self.z_dim,), es.dtype)
         x = jnp.concatenate([es, ea, rewards[..., None]], axis=-1)
         if self.mode == "prioritized":
@@ -188,8 +189,8 @@ def make_copdt_networks(cfg: CoPDTConfig, n_env: int, obs_dim: int, act_dim: int
         dt=DecisionTransformer(
             n_env, obs_dim, act_dim, d.embed_dim, d.num_layers, d.num_heads, d.state_head_dim,
             tuple(d.state_head_hidden), d.action_head_dim, tuple(d.action_head_hidden), tuple(d.action_out_hidden),
-            d.dropout, d.max_timestep, d.min_log_std, d.max_log_std, z_prefix=p.mode != "none",
-            dtype=d.compute_dtype),
+            d.dropout, d.max_timestep, d.min_log_std, d.max_log_std, z_prefix=p.mode not in ("none", "segment"),
+            segment_prefix=p.mode == "segment", dtype=d.compute_dtype),
         n_env=n_env, obs_dim=obs_dim, act_dim=act_dim, z_dim=p.z_dim, context_len=d.context_len)
 
 
@@ -202,14 +203,17 @@ def init_params(networks: CoPDTNetworks, key: PRNGKey) -> dict[str, Params]:
     sd, ad = n.codecs.state_dim, n.codecs.action_dim
     obs, act = jnp.zeros((1, n.obs_dim)), jnp.zeros((1, n.act_dim))
     s1, z = jnp.zeros((1, k)), jnp.zeros((zd,))
+    if n.prompt_encoder.mode == "segment":  # the DT's prompt is a K-step segment (Prompt-CDT)
+        z = Prompts(obs=jnp.zeros((k, n.obs_dim)), actions=jnp.zeros((k, n.act_dim)), rewards=jnp.zeros(k),
+                    costs=jnp.zeros(k), mask=jnp.ones(k))
     obs_k, act_k = jnp.zeros((1, k, n.obs_dim)), jnp.zeros((1, k, n.act_dim))
     init = lambda mod, key_i, *args: mod.init(key_i, *args).get("params", {})
     return {
         "codecs": init(n.codecs, key_c, obs, act, obs, 0),
         "prompt_encoder": init(n.prompt_encoder, key_pe, jnp.zeros((2, sd)), jnp.zeros((2, ad)), jnp.zeros(2),
                                jnp.zeros(2), jnp.ones(2)),
-        "prompt_decoders": init(n.prompt_decoders, key_pd, jnp.zeros((1, sd)), jnp.zeros((1, ad)), z),
-        "cprtg": init(n.cprtg, key_q, s1, s1, obs_k, act_k, s1, z, 0),
+        "prompt_decoders": init(n.prompt_decoders, key_pd, jnp.zeros((1, sd)), jnp.zeros((1, ad)), jnp.zeros((zd,))),
+        "cprtg": init(n.cprtg, key_q, s1, s1, obs_k, act_k, s1, jnp.zeros((zd,)), 0),
         "dt": init(n.dt, key_dt, s1, s1, obs_k, act_k, jnp.zeros((1, k), jnp.int32), s1, z, 0),
     }
 
@@ -224,7 +228,15 @@ def prompt_encoding(networks: CoPDTNetworks, codec_params: Params, encoder_param
                     act_mask: jax.Array | None = None) -> jax.Array:
     """z = p_e(tau*) (Eq. 5, Algorithm 1/2): encodes the prompt's states/actions with env `env`'s e_s, e_a,
     then applies p_e. prompts leaves [..., L, ...] -> z [..., z_dim]. obs_mask / act_mask: optional column
-    masks [obs_dim] / [act_dim] of env (padded columns are zeroed first)."""
+    masks [obs_dim] / [act_dim] of env (padded columns are zeroed first).
+
+    Prompt mode "segment" (Prompt-CDT): the prompt's first K (= context_len) steps themselves, padded columns
+    zeroed (a `Prompts` with leaves [..., K, ...]), which the DT embeds as prefix tokens."""
+    if networks.prompt_encoder.mode == "segment":
+        k = networks.context_len
+        return Prompts(obs=mask_columns(prompts.obs[..., :k, :], obs_mask),
+                       actions=mask_columns(prompts.actions[..., :k, :], act_mask), rewards=prompts.rewards[..., :k],
+                       costs=prompts.costs[..., :k], mask=prompts.mask[..., :k])
     if networks.prompt_encoder.mode == "none":
         return jnp.zeros(prompts.rewards.shape[:-1] + (networks.z_dim,), jnp.float32)
     cp = {"params": codec_params}

@@ -134,7 +134,7 @@ def make_policy_stage(networks: CoPDTNetworks, cfg: CoPDTConfig, bank: Trajector
 
     def loss(params, frozen, batch_and_traj, key):
         batch, traj = batch_and_traj
-        batch = batch.replace(z=frozen["traj_z"][traj])
+        batch = batch.replace(z=jax.tree.map(lambda x: x[traj], frozen["traj_z"]))
         key_dt, key_q = jax.random.split(key)
         l_dt, m_dt = _mean_over_tasks(lambda pr, fr, b, k: dt_one(pr["dt"], b, k, frozen=fr),
                                       params, frozen, batch, key_dt)
@@ -150,7 +150,8 @@ def make_policy_stage(networks: CoPDTNetworks, cfg: CoPDTConfig, bank: Trajector
 
 def encode_trajectories(networks: CoPDTNetworks, params: dict[str, Params], bank: TrajectoryBank,
                         prompt_len: int, chunk: int = 256) -> jax.Array:
-    """z = p_e(tau) (Eq. 5) of every trajectory's first `prompt_len` steps -> [N_traj, z_dim] (jitted, chunked)."""
+    """z = p_e(tau) (Eq. 5) of every trajectory's first `prompt_len` steps -> [N_traj, z_dim] (jitted, chunked);
+    in prompt mode "segment" (Prompt-CDT) each trajectory's first K steps, a `Prompts` with leaves [N_traj, K, ...]."""
     n = int(bank.traj_start.shape[0])
     pad = (-n) % chunk
     ids = jnp.concatenate([jnp.arange(n), jnp.zeros(pad, jnp.int32)]).reshape(-1, chunk)
@@ -164,7 +165,7 @@ def encode_trajectories(networks: CoPDTNetworks, params: dict[str, Params], bank
         return jax.lax.map(jax.vmap(one), ids)
 
     z = run(params["codecs"], params.get("prompt_encoder", {}), bank, ids)
-    return z.reshape(-1, z.shape[-1])[:n]
+    return jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:])[:n], z)
 
 
 def make_stage(name: str, networks: CoPDTNetworks, cfg: CoPDTConfig, bank: TrajectoryBank) -> Stage:

@@ -4,11 +4,19 @@ Sequence layout for a window of K steps (CoPDT's Eq. 13 order):
 
     [z] C_1 R_1 s_1 a_1  C_2 R_2 s_2 a_2 ... C_K R_K s_K a_K        length P + 4K, P = 1 if z_prefix
 
+or, for Prompt-CDT (`segment_prefix`, prompt mode "segment"), the K_p steps of an expert segment first:
+
+    c*_1 r*_1 s*_1 a*_1 ... c*_Kp r*_Kp s*_Kp a*_Kp  C_1 R_1 s_1 a_1 ...  length 4 K_p + 4K, P = 4 K_p
+
 - C / R: linear embeddings of the (already scaled) CTG and RTG scalars;
 - s: environment-specific state head (EnvMLP obs_dim -> state_head_dim) then Dense -> embed_dim;
 - a: environment-specific action head (EnvMLP act_dim -> action_head_dim) then Dense -> embed_dim;
 - a learned timestep embedding (max_timestep + 1 entries) is added to the 4 tokens of each step;
-- z: ONE prefix token Dense(z) (no timestep); it conditions every later token through attention.
+- z: ONE prefix token Dense(z) (no timestep); it conditions every later token through attention;
+- a segment step: its per-step cost and reward (own linear embeddings: they are not to-go sums), state and
+  action through the same env-specific heads and embeddings as the sequence, the timestep embedding of its
+  index within the segment, plus one learned "prompt" vector; padded segment steps (mask 0) are never
+  attended (Prompt-DT's prompt, with CDT's tokens).
 Then embedding LayerNorm + dropout, `num_layers` pre-LN causal blocks, final LayerNorm (OSRL's CDT).
 
 Mixed precision (`dtype="bfloat16"`): the blocks' matrix products (qkv, attention, out, MLP) run in bfloat16
@@ -92,7 +100,8 @@ class DecisionTransformer(nn.Module):
     """pi_theta (Eq. 11) with the cost head of Eq. 12.
 
     Attributes come from `DTConfig` plus the padded widths (`make_copdt_networks` fills them).
-    `z_prefix=False` drops the prefix token (MTCDT / W/o PE: sequence length 4K).
+    `z_prefix=False` drops the prefix token (MTCDT / W/o PE: sequence length 4K). `segment_prefix=True`
+    (Prompt-CDT) takes `z` as a `types.Prompts` segment (leaves [..., K_p, ...]) and prefixes its 4 K_p tokens.
 
     Call: `(ctg [..., K], rtg [..., K], obs [..., K, obs_dim], actions [..., K, act_dim], timesteps [..., K]
     int, mask [..., K], z [..., z_dim], env scalar int, deterministic bool)` with ctg/rtg the SCALED
@@ -118,29 +127,47 @@ class DecisionTransformer(nn.Module):
     min_log_std: float = -5.0
     max_log_std: float = 2.0
     z_prefix: bool = True
+    segment_prefix: bool = False
     dtype: str = "float32"  # compute dtype of the transformer blocks ("bfloat16": mixed precision)
 
     @nn.compact
     def __call__(self, ctg, rtg, obs, actions, timesteps, mask, z, env, deterministic: bool = True):
         e = self.embed_dim
+        if self.z_prefix and self.segment_prefix:
+            raise ValueError("z_prefix and segment_prefix are exclusive")
         dense = lambda name: nn.Dense(e, kernel_init=_dense_init, name=name)
-        time_emb = nn.Embed(self.max_timestep + 1, e, embedding_init=_dense_init, name="timestep_embed")(
-            jnp.clip(timesteps, 0, self.max_timestep))
-        c_tok = dense("ctg_embed")(ctg[..., None])
-        r_tok = dense("rtg_embed")(rtg[..., None])
-        s_feat = EnvMLP(self.n_env, self.state_head_hidden, self.state_head_dim, name="state_head")(obs, env)
-        s_tok = dense("state_embed")(s_feat)
-        a_feat = EnvMLP(self.n_env, self.action_head_hidden, self.action_head_dim, name="action_head")(actions, env)
-        a_tok = dense("action_embed")(a_feat)
-        steps = jnp.stack([c_tok, r_tok, s_tok, a_tok], axis=-2) + time_emb[..., None, :]  # [..., K, 4, E]
+        time_embed = nn.Embed(self.max_timestep + 1, e, embedding_init=_dense_init, name="timestep_embed")
+        state_head = EnvMLP(self.n_env, self.state_head_hidden, self.state_head_dim, name="state_head")
+        action_head = EnvMLP(self.n_env, self.action_head_hidden, self.action_head_dim, name="action_head")
+        state_embed, action_embed = dense("state_embed"), dense("action_embed")
+
+        def step_tokens(c_tok, r_tok, obs, actions, timesteps):  # -> [..., K, 4, E]
+            s_tok, a_tok = state_embed(state_head(obs, env)), action_embed(action_head(actions, env))
+            time_emb = time_embed(jnp.clip(timesteps, 0, self.max_timestep))
+            return jnp.stack([c_tok, r_tok, s_tok, a_tok], axis=-2) + time_emb[..., None, :]
+
+        steps = step_tokens(dense("ctg_embed")(ctg[..., None]), dense("rtg_embed")(rtg[..., None]), obs, actions,
+                            timesteps)
         *lead, k, _, _ = steps.shape
         seq = steps.reshape(*lead, 4 * k, e)
         key_mask = jnp.repeat(mask > 0, 4, axis=-1)  # [..., 4K]
-        p = int(self.z_prefix)
+        p = 0
         if self.z_prefix:
             z_tok = dense("z_embed")(z)[..., None, :]
             seq = jnp.concatenate([jnp.broadcast_to(z_tok, (*lead, 1, e)), seq], axis=-2)
             key_mask = jnp.concatenate([jnp.ones((*lead, 1), bool), key_mask], axis=-1)
+            p = 1
+        if self.segment_prefix:
+            kp = z.rewards.shape[-1]
+            n_lead = z.rewards.ndim - 1  # the segment's own leading axes, broadcast to the window's
+            seg = jax.tree.map(lambda x: jnp.broadcast_to(x, (*lead, *x.shape[n_lead:])), z)
+            prompt_vec = self.param("prompt_embed", _dense_init, (e,))
+            seg_steps = step_tokens(dense("prompt_cost_embed")(seg.costs[..., None]),
+                                    dense("prompt_reward_embed")(seg.rewards[..., None]), seg.obs, seg.actions,
+                                    jnp.arange(kp)) + prompt_vec
+            seq = jnp.concatenate([seg_steps.reshape(*lead, 4 * kp, e), seq], axis=-2)
+            key_mask = jnp.concatenate([jnp.repeat(seg.mask > 0, 4, axis=-1), key_mask], axis=-1)
+            p = 4 * kp
         x = nn.LayerNorm(name="embed_ln")(seq)
         x = nn.Dropout(self.dropout)(x, deterministic=deterministic)
         for i in range(self.num_layers):

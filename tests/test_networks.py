@@ -13,7 +13,7 @@ from copdt_jax import config as C
 from copdt_jax.layers import EnvDense, EnvMLP, MLP
 from copdt_jax.networks import PromptEncoder, init_params, make_copdt_networks
 
-from tiny_copdt import ACT, K, N_ENV, OBS, key, tiny
+from tiny_copdt import ACT, K, N_ENV, OBS, key, tiny, tiny_cfg
 
 B = 3
 
@@ -206,6 +206,30 @@ class TestDecisionTransformer:
         chex.assert_tree_all_finite(out)  # without the prefix, padded queries have no key: uniform, not NaN
         for a, b in zip(ref, out):
             np.testing.assert_allclose(a[:, 2:], b[:, 2:], rtol=1e-5, atol=1e-6)
+
+    def test_prompt_segment_prefix(self):
+        """Prompt-CDT: the segment conditions every step; its padded steps are never attended; the window's
+        causality is unchanged (step 0 does not see step 1)."""
+        from copdt_jax.types import Prompts
+        cfg = C.variant(tiny_cfg(), "prompt_cdt")
+        nets = make_copdt_networks(cfg, N_ENV, OBS, ACT)
+        p = jax.jit(lambda k: init_params(nets, k))(key(3))["dt"]
+        ks = jax.random.split(jax.random.PRNGKey(9), 4)
+        seg = Prompts(obs=jax.random.normal(ks[0], (B, K, OBS)), actions=jax.random.normal(ks[1], (B, K, ACT)),
+                      rewards=jax.random.normal(ks[2], (B, K)), costs=jnp.ones((B, K)),
+                      mask=jnp.array([[1, 1, 1, 0.0]] * B))
+        inp = {**_dt_inputs(4), "z": seg}
+        ref = _dt_apply(nets, p, inp)
+        chex.assert_shape(ref[0], (B, K, ACT))
+        padded = seg.replace(obs=seg.obs.at[:, 3].set(40.0), rewards=seg.rewards.at[:, 3].set(-7.0))
+        for a, b in zip(ref, _dt_apply(nets, p, {**inp, "z": padded})):
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+        moved = _dt_apply(nets, p, {**inp, "z": seg.replace(costs=jnp.zeros((B, K)))})[0]
+        assert not np.any(np.isclose(moved[:, 0], ref[0][:, 0]))
+        later = _dt_apply(nets, p, {**inp, "obs": inp["obs"].at[:, 1].add(2.0)})[0]
+        np.testing.assert_allclose(later[:, 0], ref[0][:, 0], rtol=1e-5, atol=1e-6)
+        with pytest.raises(ValueError, match="cprtg.mode 'fixed'"):
+            tiny_cfg().replace(prompt=dataclasses.replace(tiny_cfg().prompt, mode="segment"))
 
     def test_dropout_and_attention_paths(self, nets_params):
         nets, params = nets_params

@@ -188,3 +188,36 @@ def test_nonfinite_loss_stops_with_clear_error(data_files, tmp_path):
     # The finished codec stage's checkpoint is intact and no model was written.
     assert Checkpointer(tmp_path / "run" / "checkpoints" / "codecs").latest_step() == 100
     assert not (tmp_path / "run" / "model").exists()
+
+
+def test_prompt_cdt_variant_trains_and_reads_its_segment(data_files, tmp_path):
+    """Prompt-CDT (prompt mode "segment"): no prompt stage; the DT learns with a K-step prompt segment as prefix
+    tokens; deployment under vmap equals a loop, and the action depends on the segment."""
+    cfg = C.variant(tiny_cfg(steps=60), "prompt_cdt")
+    assert cfg.prompt.mode == "segment" and cfg.cprtg.mode == "fixed"
+    model = pipeline.load_model(pipeline.train_copdt(cfg, data_files, tmp_path / "run", progress=False,
+                                                     report=lambda s: None))
+    assert not (tmp_path / "run" / "checkpoints" / "prompt").exists() and model.params["prompt_encoder"] == {}
+    nll = [float(r["nll"]) for r in _log(tmp_path / "run", "policy")]
+    assert nll[-1] < nll[0] - 0.5
+    init, act = make_policy(model.networks, model.config, model.deploy["obs_mask"], model.deploy["act_mask"])
+    eps = [_episode(model, t) for t in ("A1", "B1")]
+    state = init(model.params, eps[0], jax.random.PRNGKey(0))
+    chex.assert_shape(state.z.obs, (cfg.dt.context_len, 6))
+    rng = np.random.default_rng(1)
+    obs = jnp.asarray(rng.normal(size=(2, 4, 6)), jnp.float32)
+    keys = jax.random.split(jax.random.PRNGKey(2), 8).reshape(2, 4, -1)
+    costs = jnp.zeros((2, 4))
+    states = jax.vmap(init, in_axes=(None, 0, 0))(model.params, jax.tree.map(lambda *x: jnp.stack(x), *eps),
+                                                  keys[:, 0])
+    vact = jax.jit(jax.vmap(act, in_axes=(None, 0, 0, 0, 0)))
+    for t in range(4):
+        a, states = vact(model.params, states, obs[:, t], costs[:, t], keys[:, t])
+    for i in range(2):
+        loop, _ = _rollout_actions(model, model.params, eps[i], keys[i], obs[i], costs[i])
+        np.testing.assert_allclose(np.asarray(a[i]), loop[-1], rtol=1e-5, atol=1e-6)
+    # the same observations with another task's prompt segment (same environment A) give another action
+    other = eps[0].replace(prompt=jax.tree.map(lambda x: x[model.task_index("A2")], model.deploy["prompts"]))
+    a1, _ = _rollout_actions(model, model.params, eps[0], keys[0], obs[0], costs[0])
+    a2, _ = _rollout_actions(model, model.params, other, keys[0], obs[0], costs[0])
+    assert np.abs(a1 - a2).max() > 1e-4

@@ -233,8 +233,8 @@ def _add_train_args(p, preset="quick"):
     from copdt_jax import config as config_lib
 
     p.add_argument("--preset", choices=sorted(config_lib.PRESETS), default=preset, help=f"network/training sizes (default {preset})")
-    p.add_argument("--variant", action="append", help="paper variant switch (repeatable): copdt, wo_pe, simp_pe, "
-                   "wo_cp, det_cp, wo_cd, small_dt, mtcdt")
+    p.add_argument("--variant", action="append",
+                   help=f"paper variant switch (repeatable): {', '.join(config_lib.VARIANTS)}")
     p.add_argument("--seed", type=int, help="training seed (default: the preset's)")
     p.add_argument("--steps-scale", type=float, help="multiply every stage's update count (e.g. 0.1 for a smoke run)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoints")

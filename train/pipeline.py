@@ -174,7 +174,7 @@ def _run_stage(name, stage, params, frozen, bank, key, ck: Checkpointer, meta: d
 
 
 def _active_stages(cfg: config_lib.CoPDTConfig) -> list[str]:
-    return [s for s in STAGES if not (s == "prompt" and cfg.prompt.mode == "none")]
+    return [s for s in STAGES if not (s == "prompt" and not cfg.prompt.has_encoder)]
 
 
 def _stage_batch_size(cfg: config_lib.CoPDTConfig, name: str) -> int:
@@ -233,7 +233,7 @@ def train_copdt(cfg: config_lib.CoPDTConfig, dataset_paths: Sequence[str | os.Pa
     traj_z = None
     try:
         for i, name in enumerate(STAGES):
-            if name == "prompt" and cfg.prompt.mode == "none":
+            if name not in _active_stages(cfg):  # no prompt encoder to train
                 continue
             stage = make_stage(name, networks, cfg, bank)
             if name == "policy":
