@@ -221,6 +221,19 @@ def variant(cfg: CoPDTConfig, name: str) -> CoPDTConfig:
     return VARIANTS[name](cfg)
 
 
+def variant_label(cfg: CoPDTConfig) -> str:
+    """The paper's name of the variant a config expresses (its switches; sizes are not looked at), e.g.
+    "CoPDT", "MTCDT", "Prompt-CDT", "W/o PE + W/o CD": report titles of models trained with `--variant`."""
+    p, q, b = cfg.prompt.mode, cfg.cprtg.mode, cfg.deploy.beta_form
+    if q == "fixed" and p in ("none", "segment"):
+        names = ["MTCDT" if p == "none" else "Prompt-CDT"]
+    else:
+        names = [n for n, on in (("W/o PE", p == "none"), ("Simp PE", p == "simple"), ("W/o CP", q == "fixed"),
+                                 ("Det CP", q == "deterministic")) if on]
+    names += ["W/o CD"] if b == "constant" else []
+    return " + ".join(names) or "CoPDT"
+
+
 def to_dict(cfg: CoPDTConfig) -> dict:
     """JSON-ready nested dict of a config (stored with every checkpoint)."""
     return dataclasses.asdict(cfg)

@@ -11,7 +11,15 @@ Safety-Gymnasium's -v0/-v1, V2 the paper's transfer threshold; any other thresho
 (`envs.spec(name).episode_length`).
 """
 
-from envs.base import DsrlConstants, MjxEnv, TaskSpec
-from envs.registry import make, names, register, resolve, spec
+import contextlib as _contextlib
+import io as _io
+
+# mujoco.mjx prints "Failed to import warp" to STDOUT when its optional Warp backend is absent (always on
+# CPU); import it once quietly so that the command line's and the benchmarks' stdout (JSON lines) stay clean.
+with _contextlib.redirect_stdout(_io.StringIO()):
+    from mujoco import mjx as _mjx  # noqa: F401
+
+from envs.base import DsrlConstants, MjxEnv, TaskSpec  # noqa: E402
+from envs.registry import make, names, register, resolve, spec  # noqa: E402
 
 __all__ = ["DsrlConstants", "MjxEnv", "TaskSpec", "make", "names", "register", "resolve", "spec"]

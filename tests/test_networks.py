@@ -108,6 +108,19 @@ def test_paper_sized_factory_builds():
     assert nets.cprtg.hist_len == 19 and nets.dt.z_prefix
 
 
+
+def test_variants_set_their_switches_and_are_named():
+    expected = {"copdt": "CoPDT", "wo_pe": "W/o PE", "simp_pe": "Simp PE", "wo_cp": "W/o CP", "det_cp": "Det CP",
+                "wo_cd": "W/o CD", "small_dt": "CoPDT", "mtcdt": "MTCDT", "prompt_cdt": "Prompt-CDT"}
+    assert set(expected) == set(C.VARIANTS)
+    for name, label in expected.items():
+        assert C.variant_label(C.variant(C.paper(), name)) == label, name
+    assert C.variant(C.paper(), "small_dt").dt.embed_dim == 128
+    assert C.variant_label(C.variant(C.variant(C.paper(), "wo_pe"), "wo_cd")) == "W/o PE + W/o CD"
+    with pytest.raises(ValueError, match="unknown variant"):
+        C.variant(C.paper(), "cdt_plus")
+
+
 ENC = PromptEncoder("prioritized", z_dim=3, hidden=(8,))  # = tiny()'s prompt encoder
 L = 6
 

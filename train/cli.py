@@ -164,8 +164,10 @@ def _evaluate_and_report(model_dir, args, out_dir) -> dict:
                 eval_seconds=time.perf_counter() - t0, devices=int(_mesh(args).devices.size))
     if not _is_primary():  # process 0 writes the reports of a multi-process run
         return summary
-    paths = report.write_reports(str(out_dir), rows, summary, meta)
-    print(report.markdown_table(summary))
+    from copdt_jax.config import variant_label
+    label = variant_label(model.config)
+    paths = report.write_reports(str(out_dir), rows, summary, {**meta, "variant": label}, title=label)
+    print(report.markdown_table(summary, label))
     print(f"reports: {', '.join(paths.values())}")
     return summary
 
