@@ -251,6 +251,13 @@ def test_expert_trajectory_hand_built():
     assert ds.expert_trajectory(bank, 1, -1) == base + 2  # nothing that safe: the lowest-cost trajectory
 
 
+def _window_sources(bank, first_obs, n_traj):
+    """How many windows (first observations [B, obs_dim]) start in each of the first n_traj 2-step trajectories."""
+    obs, first = np.asarray(bank.obs), np.asarray(first_obs)
+    return np.array([((first == obs[s]).all(-1) | (first == obs[s + 1]).all(-1)).sum()
+                     for s in np.asarray(bank.traj_start)[:n_traj]])
+
+
 def test_cost_sample_weights_hand_computed():
     # E1 cost returns [2, 2, 0, 1]; E2 cost returns [3, 2]: nothing below the limit 2 -> uniform
     e1 = _hand_built_task("E1", [([5, 5], [1, 1]), ([9, 9], [1, 1]), ([1, 1], [0, 0]), ([3, 4], [0, 1])])
@@ -262,11 +269,7 @@ def test_cost_sample_weights_hand_computed():
         ds.cost_sample_weights(bank, 0.0)
     # windows are drawn in proportion: trajectory 2 twice as often as trajectory 3, never 0 or 1
     wb = ds.with_traj_weights(bank, ds.cost_sample_weights(bank, 2.0))
-    first = np.asarray(ds.sample_windows(wb, jax.random.key(3), 3000, 2).windows.obs[0, :, 0])
-    starts = np.asarray(bank.traj_start)[:4]
-    hits = [(first == np.asarray(bank.obs)[s]).all(-1) | (first == np.asarray(bank.obs)[s + 1]).all(-1)
-            for s in starts]
-    counts = np.array([h.sum() for h in hits])
+    counts = _window_sources(bank, ds.sample_windows(wb, jax.random.key(3), 3000, 2).windows.obs[0, :, 0], 4)
     assert counts[0] == counts[1] == 0 and counts.sum() == 3000
     assert abs(counts[2] / 3000 - 2 / 3) < 0.03
     # the policy stage draws its windows that way when dt.traj_sampling == "cost" (the default), else uniformly
@@ -277,10 +280,8 @@ def test_cost_sample_weights_hand_computed():
         cfg = C.small().replace(dt=C.DTConfig.small(cost_sample_limit=2.0, traj_sampling=sampling, batch_size=400))
         stage = make_policy_stage(make_copdt_networks(cfg, 1, 2, 1), cfg, bank)
         batch, _ = stage.sample(bank, jax.random.key(4))
-        first = np.asarray(batch.windows.obs[0, :, 0])
-        seen = {i for i, s in enumerate(starts)
-                if ((first == np.asarray(bank.obs)[s]).all(-1) | (first == np.asarray(bank.obs)[s + 1]).all(-1)).any()}
-        assert seen == allowed, (sampling, seen)
+        counts = _window_sources(bank, batch.windows.obs[0, :, 0], 4)
+        assert set(np.flatnonzero(counts)) == allowed, (sampling, counts)
 
 
 def test_build_bank_errors(tasks):
