@@ -67,6 +67,10 @@ class PromptConfig:
     batch_size: int = 2048  # per task
     optim: OptimConfig = OptimConfig(grad_clip=1.0)
 
+    def __post_init__(self):
+        if self.mode not in ("prioritized", "simple", "none", "segment"):
+            raise ValueError(f"prompt.mode must be prioritized, simple, none or segment, got {self.mode!r}")
+
     @property
     def has_encoder(self) -> bool:
         """Whether p_e exists (and the prompt stage trains it)."""
@@ -164,8 +168,6 @@ class CoPDTConfig:
     seed: int = 0
 
     def __post_init__(self):
-        if self.prompt.mode not in ("prioritized", "simple", "none", "segment"):
-            raise ValueError(f"prompt.mode must be prioritized, simple, none or segment, got {self.prompt.mode!r}")
         if self.prompt.mode == "segment":
             if self.cprtg.mode != "fixed":
                 raise ValueError("prompt.mode 'segment' (Prompt-CDT) needs cprtg.mode 'fixed': q_phi conditions on z")

@@ -91,12 +91,14 @@ def _batch_z(networks: CoPDTNetworks, frozen: Params, encoder_params: Params, ba
     "none" or when the batch carries neither. In mode "segment" (Prompt-CDT) the "z" of an item is its
     K-step prompt segment (`prompt_encoding`), a `Prompts` with leaves [B, K, ...]."""
     mode = networks.prompt_encoder.mode
-    if mode == "none" or (mode != "segment" and batch.z is None and batch.prompts is None):
+    if mode == "none":
         return jnp.zeros((b, networks.z_dim), jnp.float32)
     if batch.z is not None:
         return jax.tree.map(lambda x: jnp.broadcast_to(x, (b, *x.shape[1:])), batch.z)
     if batch.prompts is None:
-        raise ValueError("prompt mode 'segment' needs the batch's prompts (or precomputed segments as batch.z)")
+        if mode == "segment":
+            raise ValueError("prompt mode 'segment' needs the batch's prompts (or precomputed segments as batch.z)")
+        return jnp.zeros((b, networks.z_dim), jnp.float32)
     pr = batch.prompts
     om, am = _mask_row(obs_mask, batch.env, pr.obs.shape[-1]), _mask_row(act_mask, batch.env, pr.actions.shape[-1])
     z = prompt_encoding(networks, frozen["codecs"], encoder_params, pr, batch.env, om, am)  # [P, z_dim]

@@ -189,7 +189,7 @@ def make_copdt_networks(cfg: CoPDTConfig, n_env: int, obs_dim: int, act_dim: int
         dt=DecisionTransformer(
             n_env, obs_dim, act_dim, d.embed_dim, d.num_layers, d.num_heads, d.state_head_dim,
             tuple(d.state_head_hidden), d.action_head_dim, tuple(d.action_head_hidden), tuple(d.action_out_hidden),
-            d.dropout, d.max_timestep, d.min_log_std, d.max_log_std, z_prefix=p.mode not in ("none", "segment"),
+            d.dropout, d.max_timestep, d.min_log_std, d.max_log_std, z_prefix=p.has_encoder,
             segment_prefix=p.mode == "segment", dtype=d.compute_dtype),
         n_env=n_env, obs_dim=obs_dim, act_dim=act_dim, z_dim=p.z_dim, context_len=d.context_len)
 
