@@ -6,6 +6,8 @@
 #      same size on the same card (benchmarks/osrl_cdt.py, needs osrl-lib + torch).
 # env: env steps/s of every velocity robot and four navigation tasks at batch 1, 256, 4096; compiled first in
 #      parallel processes into a persistent cache, then timed one after another on the quiet device.
+# all: both in one call; the env compiles (CPU only) run while the DT benchmarks (GPU-bound, ours first, then
+#      OSRL's) are timed, so that the whole set fits one 10-minute device call.
 set -u
 OUT=${OUT:-.}
 WHAT=${1:-all}
@@ -22,13 +24,13 @@ fi
 if [[ -n ${EXTRA:-} ]]; then  # an extra job run during the (CPU-bound) compile phase, e.g. a training run
   timeout "${EXTRA_LIMIT:-240}" bash -c "$EXTRA" > "$OUT/extra.log" 2>&1
 fi
-wait
 if [[ $WHAT == dt || $WHAT == all ]]; then
   for dtype in float32 bfloat16; do
     python benchmarks/dt_throughput.py --preset paper --dtype $dtype --skip act act_batch | tee -a "$LOG"
   done
   python benchmarks/osrl_cdt.py --batch 1024 --context 20 --embed 512 | tee -a "$LOG"
 fi
+wait
 if [[ $WHAT == env || $WHAT == all ]]; then
   timeout "${ENV_LIMIT:-180}" python benchmarks/env_throughput.py --tasks $ENV_TASKS --batch 1 256 4096 \
     --steps 100 --repeats 3 \
