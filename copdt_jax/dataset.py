@@ -86,6 +86,12 @@ class BankInfo:
     obs_dim: int  # widest environment
     act_dim: int
 
+    @property
+    def env_layout(self) -> tuple[tuple[str, int, int], ...]:
+        """(environment, obs_dim, act_dim) per environment: `build_bank(..., env_layout=...)` packs other tasks
+        into this bank's environment indices and widths."""
+        return tuple(zip(self.env_names, self.env_obs_dims, self.env_act_dims))
+
     def task_index(self, task: str | int) -> int:
         if isinstance(task, (int, np.integer)):
             return int(task)
@@ -103,7 +109,8 @@ def _to_go(x: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
 
 def build_bank(tasks: Sequence[tuple[TaskConstants, dict]], env_groups: Sequence[str] | None = None,
                reward_scale: float | Sequence[float] | None = None,
-               check_next_obs: bool = True) -> tuple[TrajectoryBank, BankInfo]:
+               check_next_obs: bool = True,
+               env_layout: Sequence[tuple[str, int, int]] | None = None) -> tuple[TrajectoryBank, BankInfo]:
     """Packs tasks' data into a device bank (host numpy, then one transfer).
 
     Args:
@@ -113,6 +120,9 @@ def build_bank(tasks: Sequence[tuple[TaskConstants, dict]], env_groups: Sequence
       reward_scale: None (1 / max(Rmax, 1) per task), one float, or one per task.
       check_next_obs: require next_observations[t] == observations[t + 1] inside trajectories (the layout
         stores only the final next observation of each trajectory).
+      env_layout: (environment, obs_dim, act_dim) of every environment of an existing model
+        (`BankInfo.env_layout`), instead of env_groups: the bank gets that model's environment indices and
+        padded widths, environments without a task included (fine-tuning a model on new tasks).
     Returns:
       (bank, info).
     """
@@ -122,16 +132,22 @@ def build_bank(tasks: Sequence[tuple[TaskConstants, dict]], env_groups: Sequence
     names = [c.task for c in consts]
     if len(set(names)) != len(names):
         raise ValueError(f"duplicate task names in {names}")
-    envs = list(dict.fromkeys(env_groups if env_groups is not None else [c.env_group for c in consts]))
+    if env_layout is not None and env_groups is not None:
+        raise ValueError("build_bank takes env_groups or env_layout, not both")
+    if env_layout is not None:
+        envs = [str(e) for e, _, _ in env_layout]
+        dims = {str(e): (int(o), int(a), "the layout") for e, o, a in env_layout}
+    else:
+        envs = list(dict.fromkeys(env_groups if env_groups is not None else [c.env_group for c in consts]))
+        dims = {}
     for c in consts:
         if c.env_group not in envs:
-            raise ValueError(f"task {c.task!r} has environment {c.env_group!r}, not in env_groups {envs}")
-    dims = {}
-    for c in consts:
-        d = dims.setdefault(c.env_group, (c.obs_dim, c.act_dim, c.task))
+            where = "the model's environments" if env_layout is not None else "env_groups"
+            raise ValueError(f"task {c.task!r} has environment {c.env_group!r}, not in {where} {envs}")
+        d = dims.setdefault(c.env_group, (c.obs_dim, c.act_dim, f"task {c.task!r}"))
         if d[:2] != (c.obs_dim, c.act_dim):
             raise ValueError(f"environment {c.env_group!r}: task {c.task!r} has obs/act dims "
-                             f"{c.obs_dim}/{c.act_dim} but task {d[2]!r} has {d[0]}/{d[1]}")
+                             f"{c.obs_dim}/{c.act_dim} but {d[2]} has {d[0]}/{d[1]}")
     empty = [e for e in envs if e not in dims]
     if empty:
         raise ValueError(f"environment(s) {empty} have no task")

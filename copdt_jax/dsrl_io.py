@@ -174,6 +174,24 @@ def episode_returns(data: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndar
     return seg(data["rewards"]), seg(data["costs"])
 
 
+def expert_subset(data: Mapping[str, np.ndarray], n: int, budget: float, *,
+                  source: str = "<data>") -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """The `n` trajectories of highest reward return among those with cost return <= budget, in file order
+    (the paper's transfer data: 10 expert trajectories at budget 10); returns (data of just them, their
+    indices). Fewer than n qualifying: all of them; none: ValueError naming `source`."""
+    if n < 1:
+        raise ValueError(f"expert_subset needs n >= 1, got {n}")
+    rewards, costs = episode_returns(data)
+    ok = np.flatnonzero(costs <= budget)
+    if not len(ok):
+        raise ValueError(f"{source}: no trajectory has cost return <= {budget} (lowest: "
+                         f"{costs.min() if len(costs) else 'no trajectories'}); cannot pick expert trajectories")
+    ids = np.sort(ok[np.argsort(-rewards[ok], kind="stable")[:n]])
+    starts, ends = trajectory_bounds(data)
+    rows = np.concatenate([np.arange(starts[i], ends[i]) for i in ids])
+    return {k: np.asarray(v)[rows] for k, v in data.items()}, ids
+
+
 def compute_constants(data: Mapping[str, np.ndarray], task: str, env_group: str,
                       episode_length: int) -> TaskConstants:
     """Constants of a recorded dataset: rmax / rmin = max / min episode reward return, max_cost = max

@@ -21,10 +21,11 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from copdt_jax import losses
-from copdt_jax.config import CoPDTConfig
+from copdt_jax import lora, losses
+from copdt_jax.config import CoPDTConfig, OptimConfig
 from copdt_jax.dataset import (TrajectoryBank, cost_sample_weights, prompt_from_trajectory, sample_env_transitions,
                                sample_task_batch)
+from copdt_jax.lora import LoRAConfig
 from copdt_jax.networks import CoPDTNetworks, prompt_encoding
 from copdt_jax.optim import TrainState, make_multi_optimizer, make_optimizer, make_scanned_updates, make_update
 from copdt_jax.types import Params, TaskBatch
@@ -166,6 +167,16 @@ def encode_trajectories(networks: CoPDTNetworks, params: dict[str, Params], bank
 
     z = run(params["codecs"], params.get("prompt_encoder", {}), bank, ids)
     return jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:])[:n], z)
+
+
+def adapt_stage(stage: Stage, lora_cfg: LoRAConfig, optim: OptimConfig) -> Stage:
+    """`stage` training LoRA adapters (`copdt_jax.lora`) of its trainable components instead of the components:
+    `init` takes the adapter tree ({component: adapters}, one entry per `stage.trainable`, possibly empty) and
+    `frozen` must hold the pretrained components under `lora.BASE_KEY`. The loss, sampler and step counts
+    are the stage's own (paper Sec. 5.3: the same objective, fewer trainable parameters)."""
+    loss = lora.adapt_loss(stage.loss, lora_cfg)
+    return _build(stage.name, stage.trainable, make_multi_optimizer({k: optim for k in stage.trainable}), loss,
+                  stage.sample, stage.steps, stage.updates_per_call)
 
 
 def make_stage(name: str, networks: CoPDTNetworks, cfg: CoPDTConfig, bank: TrajectoryBank) -> Stage:

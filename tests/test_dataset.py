@@ -284,6 +284,28 @@ def test_cost_sample_weights_hand_computed():
         assert set(np.flatnonzero(counts)) == allowed, (sampling, counts)
 
 
+def test_env_layout_packs_a_task_into_another_banks_environments():
+    """A bank of one H task built with the layout (W: 3/2, H: 2/1): H keeps index 1 and the layout's widths and
+    masks, W has no task; the rows are those of the bank built without a layout, padded to width 3."""
+    consts, data = _hand_task()
+    alone, _ = ds.build_bank([(consts, data)])
+    bank, info = ds.build_bank([(consts, data)], env_layout=[("W", 3, 2), ("H", 2, 1)])
+    assert info.env_names == ("W", "H") and info.task_env == (1,) and (info.obs_dim, info.act_dim) == (3, 2)
+    assert info.env_layout == (("W", 3, 2), ("H", 2, 1))
+    np.testing.assert_array_equal(bank.obs_mask, [[1, 1, 1], [1, 1, 0]])
+    np.testing.assert_array_equal(bank.act_mask, [[1, 1], [1, 0]])
+    np.testing.assert_array_equal(bank.obs[:, :2], alone.obs)
+    np.testing.assert_array_equal(bank.obs[:, 2], 0)
+    np.testing.assert_array_equal(bank.env_step_count, [0, 5])
+    np.testing.assert_array_equal(bank.rtg, alone.rtg)
+    with pytest.raises(ValueError, match="obs/act dims"):
+        ds.build_bank([(consts, data)], env_layout=[("H", 3, 1)])
+    with pytest.raises(ValueError, match="not in the model's environments"):
+        ds.build_bank([(consts, data)], env_layout=[("W", 3, 2)])
+    with pytest.raises(ValueError, match="not both"):
+        ds.build_bank([(consts, data)], env_groups=["H"], env_layout=[("H", 2, 1)])
+
+
 def test_build_bank_errors(tasks):
     bad_dims = ds.synthetic_task(0, "A3", "A", 4, 2, 10, 2)
     with pytest.raises(ValueError, match="obs/act dims"):

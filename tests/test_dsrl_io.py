@@ -59,6 +59,20 @@ def test_split_trajectories_hand_built():
     assert starts.tolist() == [0, 3, 5] and ends.tolist() == [3, 5, 7]
 
 
+def test_expert_subset_hand_built():
+    """Trajectories (reward, cost): (3, 0), (7, 5), (9, 20), (5, 2); budget 10 -> the best two are 1 and 3."""
+    term = np.array([1, 0, 1, 1, 0, 1], bool)
+    data = {"rewards": np.array([3, 3, 4, 9, 2, 3.0]), "costs": np.array([0, 5, 0, 20, 1, 1.0]),
+            "terminals": term, "timeouts": np.zeros(6, bool), "observations": np.arange(6.0)[:, None]}
+    sub, ids = io.expert_subset(data, 2, 10.0)
+    assert ids.tolist() == [1, 3]
+    np.testing.assert_array_equal(sub["observations"][:, 0], [1, 2, 4, 5])
+    assert [list(t["rewards"]) for t in io.split_trajectories(sub)] == [[3, 4], [2, 3]]
+    assert io.expert_subset(data, 10, 10.0)[1].tolist() == [0, 1, 3]  # fewer qualify than asked: all of them
+    with pytest.raises(ValueError, match="my.hdf5: no trajectory has cost return <= 0.5"):
+        io.expert_subset(dict(data, costs=data["costs"] + 1), 2, 0.5, source="my.hdf5")
+
+
 def _break(data, how):
     d = {k: np.array(v) for k, v in data.items()}
     if how == "missing":

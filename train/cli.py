@@ -4,6 +4,7 @@
     copdt train --data data/bundled/*.hdf5 --out runs/mine --preset quick
     copdt eval runs/mine/model --budgets 10 20 40 80 --episodes 20 --seeds 0 1 2
     copdt sweep runs/mine/model --beta-ends 0.5 0.6 0.7 0.8 0.9
+    copdt finetune runs/mine/model --data new_task.hdf5 --out runs/ft --method lora --rank 8   (transfer)
     copdt stats data/bundled/*.hdf5
     copdt behaviour --task HopperVelocityV1 --out-dir runs/behaviour/hopper     (PPO-Lagrangian)
     copdt record --task HopperVelocityV1 --snapshots runs/behaviour/hopper --out data/
@@ -89,9 +90,9 @@ def _positive_float(s: str) -> float:
     try:
         v = float(s)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"budget {s!r} is not a number") from None
+        raise argparse.ArgumentTypeError(f"{s!r} is not a number") from None
     if not v > 0 or v == float("inf"):
-        raise argparse.ArgumentTypeError(f"budget {s!r} must be a positive number")
+        raise argparse.ArgumentTypeError(f"{s!r} must be a positive number")
     return v
 
 
@@ -135,6 +136,24 @@ def cmd_train(args) -> int:
     out = train_copdt(_config(args), _data_files(args.data), args.out, stages=args.stages or ("codecs", "prompt", "policy"),
                       resume=args.resume, checkpoint_every=args.checkpoint_every,
                       progress=not args.no_progress and _is_primary(), mesh=_mesh(args))
+    print(f"model written to {out} ({time.perf_counter() - t0:.1f} s)")
+    return 0
+
+
+def cmd_finetune(args) -> int:
+    from copdt_jax.lora import DEFAULT_TARGETS, LoRAConfig
+    from train.finetune import finetune_copdt
+
+    lora_cfg = LoRAConfig(rank=args.rank, alpha=args.alpha, targets=args.lora_targets or DEFAULT_TARGETS)
+    files = _data_files([args.data])
+    if len(files) != 1:
+        raise ValueError(f"--data must be one dataset file (one new task), got {len(files)}: {files}")
+    t0 = time.perf_counter()
+    out = finetune_copdt(args.model, files[0], args.out, method=args.method, lora_cfg=lora_cfg, steps=args.steps,
+                         learning_rate=args.lr, experts=None if args.experts == 0 else args.experts,
+                         expert_budget=args.expert_budget, seed=args.seed, resume=args.resume,
+                         checkpoint_every=args.checkpoint_every, progress=not args.no_progress and _is_primary(),
+                         mesh=_mesh(args))
     print(f"model written to {out} ({time.perf_counter() - t0:.1f} s)")
     return 0
 
@@ -266,6 +285,27 @@ def build_parser() -> argparse.ArgumentParser:
     _add_train_args(t)
     _add_device_args(t)
     t.set_defaults(func=cmd_train)
+
+    f = sub.add_parser("finetune", help="transfer a trained model to a new task of its environments (FFT, LoRA, scratch)")
+    f.add_argument("model", help="the pretrained model directory (<run>/model)")
+    f.add_argument("--data", required=True, help="the new task's dataset file")
+    f.add_argument("--out", required=True, help="run directory of the fine-tuning")
+    f.add_argument("--method", choices=("fft", "lora", "scratch"), default="lora",
+                   help="full fine-tuning, LoRA adapters, or all stages from scratch on the same data (default lora)")
+    f.add_argument("--rank", type=_positive_int, default=8, help="LoRA rank r (default 8)")
+    f.add_argument("--alpha", type=float, help="LoRA alpha (default 2r, as the paper)")
+    f.add_argument("--lora-targets", metavar="REGEX", help="kernels to adapt (default: the DT's transformer and q_phi's MLP)")
+    f.add_argument("--experts", type=_nonnegative_int, default=10,
+                   help="train on the N best trajectories with cost <= --expert-budget (default 10; 0: all)")
+    f.add_argument("--expert-budget", type=_positive_float, default=10.0, help="cost bound of the experts (default 10)")
+    f.add_argument("--steps", type=_positive_int, help="policy-stage updates (default: the model's)")
+    f.add_argument("--lr", type=_positive_float, help="learning rate (default: the model's)")
+    f.add_argument("--seed", type=int, help="seed (default: the model's)")
+    f.add_argument("--checkpoint-every", type=int, default=10, help="host calls between checkpoints (default 10)")
+    f.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoints")
+    f.add_argument("--no-progress", action="store_true", help="no progress bars")
+    _add_device_args(f)
+    f.set_defaults(func=cmd_finetune)
 
     e = sub.add_parser("eval", help="evaluate a trained model across budgets on the MJX tasks")
     e.add_argument("model", help="the model directory of a run (<run>/model)")

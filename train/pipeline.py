@@ -60,6 +60,12 @@ class Model:
     deploy: dict  # arrays: prompts (Prompts [M, L]), reward_scale [M], task_env [M], obs_mask, act_mask, ...
     tasks: tuple[dsrl_io.TaskConstants, ...]
     env_names: tuple[str, ...]
+    env_dims: tuple[tuple[int, int], ...] = ()  # (obs_dim, act_dim) per environment
+
+    @property
+    def env_layout(self) -> tuple[tuple[str, int, int], ...]:
+        """(environment, obs_dim, act_dim) per environment, for `build_bank(..., env_layout=...)`."""
+        return tuple((e, o, a) for e, (o, a) in zip(self.env_names, self.env_dims))
 
     def task_index(self, name: str) -> int:
         names = [t.task for t in self.tasks]
@@ -84,6 +90,7 @@ def load_datasets(paths: Sequence[str | os.PathLike]) -> list[tuple[dsrl_io.Task
 
 def _bank_meta(info: BankInfo) -> dict:
     return {"tasks": [dataclasses.asdict(c) for c in info.constants], "env_names": list(info.env_names),
+            "env_obs_dims": list(info.env_obs_dims), "env_act_dims": list(info.env_act_dims),
             "obs_dim": info.obs_dim, "act_dim": info.act_dim}
 
 
@@ -295,7 +302,12 @@ def load_model(directory: str | os.PathLike, mesh=None) -> Model:
     networks = make_copdt_networks(cfg, len(b["env_names"]), b["obs_dim"], b["act_dim"])
     expected = jax.eval_shape(lambda: init_params(networks, jax.random.PRNGKey(0)))
     state = _restore_as_saved(ck, expected, sharding.make_mesh() if mesh is None else mesh)
-    return Model(cfg, networks, state["params"], state["deploy"], tasks, tuple(b["env_names"]))
+    if "env_obs_dims" in b:
+        env_dims = tuple(zip(b["env_obs_dims"], b["env_act_dims"]))
+    else:  # models written before the layout was stored: the environments of their tasks
+        seen = {t.env_group: (t.obs_dim, t.act_dim) for t in tasks}
+        env_dims = tuple(seen.get(e, (b["obs_dim"], b["act_dim"])) for e in b["env_names"])
+    return Model(cfg, networks, state["params"], state["deploy"], tasks, tuple(b["env_names"]), env_dims)
 
 
 def _restore_as_saved(ck: Checkpointer, expected_params, mesh) -> dict:
