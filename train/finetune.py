@@ -37,7 +37,7 @@ from copdt_jax import dsrl_io, lora, sharding
 from copdt_jax.checkpoint import Checkpointer
 from copdt_jax.dataset import build_bank
 from copdt_jax.training import adapt_stage, encode_trajectories, frozen_inputs, make_policy_stage
-from train.pipeline import _bank_meta, _Logger, _run_stage, load_model, save_model, train_copdt
+from train.pipeline import _bank_meta, _Logger, _run_stage, check_run_dir, load_model, save_model, train_copdt
 
 METHODS = ("fft", "lora", "scratch")
 
@@ -78,8 +78,7 @@ def finetune_copdt(model_dir: str | os.PathLike, dataset: str | os.PathLike, out
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     lora_cfg = lora_cfg or lora.LoRAConfig()
     out = pathlib.Path(out_dir)
-    if out.exists() and any(out.iterdir()) and not resume:
-        raise FileExistsError(f"{out} already holds a run; pass resume=True (--resume) to continue it, or pick another directory")
+    check_run_dir(out, resume)
     mesh = sharding.make_mesh() if mesh is None else mesh
     model = load_model(model_dir, mesh)
     data, const = dsrl_io.read_dataset(dataset)

@@ -197,6 +197,12 @@ def check_batch_sizes(cfg: config_lib.CoPDTConfig, mesh, stages: Sequence[str] =
             sharding.check_divisible(_stage_batch_size(cfg, name), mesh, sharding.STAGE_BATCH_FIELDS[name])
 
 
+def check_run_dir(out: pathlib.Path, resume: bool) -> None:
+    """FileExistsError if `out` already holds files and this is not a resumed run (nothing is overwritten)."""
+    if out.exists() and any(out.iterdir()) and not resume:
+        raise FileExistsError(f"{out} already holds a run; pass resume=True (--resume) to continue it, or pick another directory")
+
+
 def train_copdt(cfg: config_lib.CoPDTConfig, dataset_paths: Sequence[str | os.PathLike], out_dir: str | os.PathLike, *,
                 stages: Sequence[str] = STAGES, resume: bool = False, checkpoint_every: int = 10,
                 report: Callable[[str], None] = print, progress: bool = True, mesh=None) -> pathlib.Path:
@@ -215,8 +221,7 @@ def train_copdt(cfg: config_lib.CoPDTConfig, dataset_paths: Sequence[str | os.Pa
     primary = jax.process_index() == 0
     if not primary:
         report = lambda s: None  # noqa: E731  (process 0 reports for all)
-    if out.exists() and any(out.iterdir()) and not resume:
-        raise FileExistsError(f"{out} already holds a run; pass resume=True (--resume) to continue it, or pick another directory")
+    check_run_dir(out, resume)
     if jax.process_count() > 1:  # every process has checked `out` before process 0 writes into it
         from jax.experimental import multihost_utils
         multihost_utils.sync_global_devices("copdt train_copdt: output directory checked")
