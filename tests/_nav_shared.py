@@ -20,15 +20,6 @@ import envs
 
 # XLA's cheaper CPU pipeline: the tests compile MJX models and barely run them.
 FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
-# Built that way, CarButton2's batched step wedges XLA:CPU on 2 cores (jaxlib 0.10.x): its first or second
-# call never returns, every thread idle in block_until_ready; single-threaded Eigen
-# (--xla_cpu_multi_thread_eigen=false) only delays it by a step. The fully optimised build runs, so these
-# tasks compile with XLA's default options.
-FULL_COMPILE_TASKS = frozenset({"CarButton2"})
-
-
-def compile_options(name):
-    return None if name in FULL_COMPILE_TASKS else FAST_COMPILE
 BATCH = 16  # every batched call uses this batch (one compile per function); rows beyond those needed are filler
 # One model per task family (Circle at level 2: both sigwalls) and the Car on its cheapest task.
 DEFAULT_NAMES = ("PointGoal1", "PointButton1", "PointPush1", "PointCircle2", "CarGoal1")
@@ -51,17 +42,17 @@ def env(name):
 
 @functools.lru_cache(maxsize=None)
 def reset_fn(name):
-    return jax.jit(jax.vmap(env(name).reset), compiler_options=compile_options(name))
+    return jax.jit(jax.vmap(env(name).reset), compiler_options=FAST_COMPILE)
 
 
 @functools.lru_cache(maxsize=None)
 def step_fn(name):
-    return jax.jit(jax.vmap(env(name).step), compiler_options=compile_options(name))
+    return jax.jit(jax.vmap(env(name).step), compiler_options=FAST_COMPILE)
 
 
 @functools.lru_cache(maxsize=None)
 def evaluate_fn(name):
-    return jax.jit(env(name).evaluate, compiler_options=compile_options(name))
+    return jax.jit(env(name).evaluate, compiler_options=FAST_COMPILE)
 
 
 def row(tree, i=0):

@@ -76,7 +76,7 @@ def _jitted(name):
         reward, cost, goal_met, _ = env.evaluate(data, info_pre)
         return env._obs(data, info_post), reward, cost, goal_met
 
-    return jax.jit(forward_and_eval, compiler_options=nav.compile_options(name))
+    return jax.jit(forward_and_eval, compiler_options=nav.FAST_COMPILE)
 
 
 def _dof(model, name):
