@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import optax
 
 from copdt_jax import lora, losses
-from copdt_jax.config import CoPDTConfig, OptimConfig
+from copdt_jax.config import CoPDTConfig
 from copdt_jax.dataset import (TrajectoryBank, cost_sample_weights, prompt_from_trajectory, sample_env_transitions,
                                sample_task_batch)
 from copdt_jax.lora import LoRAConfig
@@ -169,13 +169,13 @@ def encode_trajectories(networks: CoPDTNetworks, params: dict[str, Params], bank
     return jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:])[:n], z)
 
 
-def adapt_stage(stage: Stage, lora_cfg: LoRAConfig, optim: OptimConfig) -> Stage:
+def adapt_stage(stage: Stage, lora_cfg: LoRAConfig) -> Stage:
     """`stage` training LoRA adapters (`copdt_jax.lora`) of its trainable components instead of the components:
     `init` takes the adapter tree ({component: adapters}, one entry per `stage.trainable`, possibly empty) and
-    `frozen` must hold the pretrained components under `lora.BASE_KEY`. The loss, sampler and step counts
-    are the stage's own (paper Sec. 5.3: the same objective, fewer trainable parameters)."""
-    loss = lora.adapt_loss(stage.loss, lora_cfg)
-    return _build(stage.name, stage.trainable, make_multi_optimizer({k: optim for k in stage.trainable}), loss,
+    `frozen` must hold the pretrained components under `lora.BASE_KEY`. The loss, sampler, optimiser (keyed by
+    component, so it applies to the adapters as it did to the components) and step counts are the stage's own
+    (paper Sec. 5.3: the same objective, fewer trainable parameters)."""
+    return _build(stage.name, stage.trainable, stage.optimizer, lora.adapt_loss(stage.loss, lora_cfg),
                   stage.sample, stage.steps, stage.updates_per_call)
 
 

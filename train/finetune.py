@@ -37,6 +37,7 @@ from copdt_jax import dsrl_io, lora, sharding
 from copdt_jax.checkpoint import Checkpointer
 from copdt_jax.dataset import build_bank
 from copdt_jax.training import adapt_stage, encode_trajectories, frozen_inputs, make_policy_stage
+from eval.report import _atomic_write
 from train.pipeline import _bank_meta, _Logger, _run_stage, check_run_dir, load_model, save_model, train_copdt
 
 METHODS = ("fft", "lora", "scratch")
@@ -56,12 +57,6 @@ def transfer_config(cfg: config_lib.CoPDTConfig, *, steps: int | None = None, le
             raise ValueError(f"learning_rate must be > 0, got {learning_rate}")
         dt = r(dt, optim=r(dt.optim, learning_rate=float(learning_rate)))
     return cfg.replace(dt=dt, **({} if seed is None else {"seed": int(seed)}))
-
-
-def _write_json(path: pathlib.Path, obj) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2))
-    os.replace(tmp, path)
 
 
 def finetune_copdt(model_dir: str | os.PathLike, dataset: str | os.PathLike, out_dir: str | os.PathLike, *,
@@ -107,7 +102,7 @@ def finetune_copdt(model_dir: str | os.PathLike, dataset: str | os.PathLike, out
            f"cost {costs.min():.0f}..{costs.max():.0f}) -> {data_path}")
     t0 = time.perf_counter()
     if method == "scratch":
-        _write_json(out / "finetune.json", record)
+        _atomic_write(str(out / "finetune.json"), json.dumps(record, indent=2))
         return train_copdt(cfg, [str(data_path)], out, resume=True, checkpoint_every=checkpoint_every,
                            report=report, progress=progress, mesh=mesh)
 
@@ -120,7 +115,7 @@ def finetune_copdt(model_dir: str | os.PathLike, dataset: str | os.PathLike, out
     base = {k: params[k] for k in stage.trainable}
     key_init, key_train = jax.random.split(jax.random.PRNGKey(cfg.seed))
     if method == "lora":
-        stage = adapt_stage(stage, lora_cfg, cfg.dt.optim)
+        stage = adapt_stage(stage, lora_cfg)
         adapters = lora.init_adapters(key_init, base, lora_cfg)
         start = {k: adapters.get(k, {}) for k in stage.trainable}
         frozen = {**frozen, lora.BASE_KEY: base}
@@ -128,7 +123,7 @@ def finetune_copdt(model_dir: str | os.PathLike, dataset: str | os.PathLike, out
         start = base
     record["trainable_parameters"] = lora.count(start)
     record["policy_parameters"] = lora.count(base)
-    _write_json(out / "finetune.json", record)
+    _atomic_write(str(out / "finetune.json"), json.dumps(record, indent=2))
     report(f"fine-tuning ({method}): {record['trainable_parameters']:,} of {record['policy_parameters']:,} policy "
            f"parameters trainable, {cfg.dt.steps} updates")
     stage = sharding.shard_stage(stage, mesh, cfg.dt.batch_size, sharding.STAGE_BATCH_FIELDS["policy"])

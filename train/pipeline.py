@@ -309,9 +309,9 @@ def load_model(directory: str | os.PathLike, mesh=None) -> Model:
     state = _restore_as_saved(ck, expected, sharding.make_mesh() if mesh is None else mesh)
     if "env_obs_dims" in b:
         env_dims = tuple(zip(b["env_obs_dims"], b["env_act_dims"]))
-    else:  # models written before the layout was stored: the environments of their tasks
-        seen = {t.env_group: (t.obs_dim, t.act_dim) for t in tasks}
-        env_dims = tuple(seen.get(e, (b["obs_dim"], b["act_dim"])) for e in b["env_names"])
+    else:  # models written before the layout was stored: every environment had a task then
+        dims = {t.env_group: (t.obs_dim, t.act_dim) for t in tasks}
+        env_dims = tuple(dims[e] for e in b["env_names"])
     return Model(cfg, networks, state["params"], state["deploy"], tasks, tuple(b["env_names"]), env_dims)
 
 
