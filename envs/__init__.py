@@ -21,5 +21,7 @@ with _contextlib.redirect_stdout(_io.StringIO()):
 
 from envs.base import DsrlConstants, MjxEnv, TaskSpec  # noqa: E402
 from envs.registry import make, names, register, resolve, spec  # noqa: E402
+from envs.wrappers import SequentialBatchWrapper  # noqa: E402
 
-__all__ = ["DsrlConstants", "MjxEnv", "TaskSpec", "make", "names", "register", "resolve", "spec"]
+__all__ = ["DsrlConstants", "MjxEnv", "SequentialBatchWrapper", "TaskSpec", "make", "names", "register", "resolve",
+           "spec"]

@@ -34,6 +34,8 @@ SETTINGS = {
                                           doc="one model for all tasks, budgets 10/20/40/80"),
 }
 
+ENV_BATCHING = ("vmap", "sequential")
+
 
 @dataclasses.dataclass(frozen=True)
 class EvalOptions:
@@ -48,6 +50,9 @@ class EvalOptions:
     num_rtg_samples: int | None = None
     max_parallel: int = 4096
     episode_length: int | None = None  # None: each task's own time limit
+    # "vmap": the env step is vectorised over episodes; "sequential": rows one after another inside the graph
+    # (envs.SequentialBatchWrapper: the workaround for jaxlib 0.10.x's batched-Cholesky deadlock on small CPUs)
+    env_batching: str = "vmap"
 
 
 def validate_budgets(budgets: Sequence) -> tuple[float, ...]:
@@ -82,7 +87,8 @@ def _deploy_config(model, opts: EvalOptions):
 
 
 @functools.lru_cache(maxsize=32)
-def _task_rollout(networks, cfg, task: str, length: int, act_size: int, obs_mask_key, act_mask_key, mesh=None):
+def _task_rollout(networks, cfg, task: str, length: int, act_size: int, obs_mask_key, act_mask_key, mesh=None,
+                  env_batching: str = "vmap"):
     """The jitted batched rollout of one task (cached: repeated evaluations do not recompile).
 
     Task constants (prompt, env index, RTG scale) travel in the broadcast `params` argument
@@ -100,8 +106,9 @@ def _task_rollout(networks, cfg, task: str, length: int, act_size: int, obs_mask
         action, state = act(p["model"], state, obs, last_cost, key, last_reward=last_reward)
         return action[:act_size], state
 
-    return make_batched_rollout(envs.make(task), task_init, task_act, length, pass_reward=cfg.cprtg.mode == "fixed",
-                                mesh=mesh)
+    env = envs.make(task)
+    env = envs.SequentialBatchWrapper(env) if env_batching == "sequential" else env
+    return make_batched_rollout(env, task_init, task_act, length, pass_reward=cfg.cprtg.mode == "fixed", mesh=mesh)
 
 
 def _hashable(x) -> tuple:
@@ -117,6 +124,8 @@ def evaluate(model, opts: EvalOptions = EvalOptions(), report_fn: Callable[[str]
     None: all visible devices. The returns do not depend on the device count.
     """
     budgets = validate_budgets(opts.budgets)
+    if opts.env_batching not in ENV_BATCHING:
+        raise ValueError(f"env_batching must be one of {ENV_BATCHING}, got {opts.env_batching!r}")
     mesh = sharding.make_mesh() if mesh is None else mesh
     cfg = _deploy_config(model, opts)
     names = opts.tasks or tuple(t.task for t in model.tasks)
@@ -130,7 +139,8 @@ def evaluate(model, opts: EvalOptions = EvalOptions(), report_fn: Callable[[str]
                              f"the model was trained on {const.obs_dim}/{const.act_dim}")
         length = opts.episode_length or spec.episode_length
         rollout = _task_rollout(model.networks, cfg, const.task, length, spec.action_size,
-                                _hashable(model.deploy["obs_mask"]), _hashable(model.deploy["act_mask"]), mesh)
+                                _hashable(model.deploy["obs_mask"]), _hashable(model.deploy["act_mask"]), mesh,
+                                opts.env_batching)
         task_params = {"model": model.params, "prompt": jax.tree.map(lambda x: x[m], model.deploy["prompts"]),
                        "env": model.deploy["task_env"][m], "scale": model.deploy["reward_scale"][m],
                        # RTG-token support (models saved before it existed have none: no clip)

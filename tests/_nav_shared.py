@@ -23,12 +23,8 @@ FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive
 BATCH = 16  # every batched call uses this batch (one compile per function); rows beyond those needed are filler
 # One model per task family (Circle at level 2: both sigwalls) and the Car on its cheapest task.
 DEFAULT_NAMES = ("PointGoal1", "PointButton1", "PointPush1", "PointCircle2", "CarGoal1")
-# Tasks whose vmapped step deadlocks XLA:CPU on 2 cores with jaxlib 0.10.x: MJX's Newton solver factors its
-# Hessian with jax.scipy.linalg.cho_factor; batched, that is LAPACK potrf through jaxlib's ParallelBatchMap,
-# which fans the batch out onto the XLA:CPU intra-op pool and blocks a pool thread until it is done; when
-# every pool thread is such a waiter nothing runs (native stacks: all workers in BlockingCounter::Wait under
-# CholeskyFactorization). Their batched step is a lax.map over the rows instead (unbatched factorisations,
-# same numbers).
+# Tasks whose vmapped step deadlocks XLA:CPU on 2 cores with jaxlib 0.10.x (batched LAPACK Cholesky, see
+# envs/wrappers.py): their batched step runs the rows one after another (envs.SequentialBatchWrapper).
 MAP_BATCH = ("CarButton2",)
 
 
@@ -54,10 +50,8 @@ def reset_fn(name):
 
 @functools.lru_cache(maxsize=None)
 def step_fn(name):
-    step = env(name).step
-    if name in MAP_BATCH:
-        return jax.jit(lambda s, a: jax.lax.map(lambda sa: step(*sa), (s, a)), compiler_options=FAST_COMPILE)
-    return jax.jit(jax.vmap(step), compiler_options=FAST_COMPILE)
+    e = envs.SequentialBatchWrapper(env(name)) if name in MAP_BATCH else env(name)
+    return jax.jit(jax.vmap(e.step), compiler_options=FAST_COMPILE)
 
 
 @functools.lru_cache(maxsize=None)

@@ -66,10 +66,13 @@ def sequential_returns(model, budgets, seeds, episodes):
     return np.array(out)
 
 
-def test_batched_evaluator_equals_sequential_rollout(model):
+@pytest.mark.parametrize("env_batching", ["vmap", pytest.param("sequential", marks=pytest.mark.slow)])
+def test_batched_evaluator_equals_sequential_rollout(model, env_batching):
     # 4 episodes run 3 at a time: two chunks, the second padded (chunking must not change results).
+    # env_batching "sequential": the env rows run one after another inside the graph (SequentialBatchWrapper).
     budgets, seeds, episodes = (5.0, 20.0), (0,), 2
-    opts = evaluator.EvalOptions(budgets=budgets, seeds=seeds, episodes=episodes, episode_length=LENGTH, max_parallel=3)
+    opts = evaluator.EvalOptions(budgets=budgets, seeds=seeds, episodes=episodes, episode_length=LENGTH, max_parallel=3,
+                                 env_batching=env_batching)
     rows = evaluator.evaluate(model, opts, report_fn=lambda s: None)
     batched = np.array([(r["reward_return"], r["cost_return"], r["length"]) for r in rows])
     ref = sequential_returns(model, budgets, seeds, episodes)
@@ -86,5 +89,7 @@ def test_bad_budgets_and_unknown_task(model):
         evaluator.validate_budgets([10, -1])
     with pytest.raises(ValueError, match="not a number"):
         evaluator.validate_budgets(["ten"])
+    with pytest.raises(ValueError, match="env_batching"):
+        evaluator.evaluate(model, evaluator.EvalOptions(env_batching="pmap"), report_fn=lambda s: None)
     with pytest.raises(KeyError, match="not in this model"):
         evaluator.evaluate(model, evaluator.EvalOptions(tasks=("PointGoal1",)), report_fn=lambda s: None)

@@ -165,7 +165,7 @@ def _eval_options(args):
     return EvalOptions(budgets=tuple(budgets), episodes=args.episodes, seeds=tuple(args.seeds),
                        tasks=tuple(args.tasks) if args.tasks else None, beta_end=args.beta_end, action=args.action,
                        num_rtg_samples=args.rtg_samples, max_parallel=args.max_parallel,
-                       episode_length=args.episode_length)
+                       episode_length=args.episode_length, env_batching=args.env_batching)
 
 
 def _evaluate_and_report(model_dir, args, out_dir) -> dict:
@@ -233,7 +233,7 @@ def cmd_demo(args) -> int:
 
 
 def _add_eval_args(p, episodes=20, seeds=(0, 1, 2), with_out=True):
-    from eval.evaluator import SETTINGS
+    from eval.evaluator import ENV_BATCHING, SETTINGS
 
     p.add_argument("--setting", choices=sorted(SETTINGS), default="multi-constraint-multi-budget",
                    help="the paper's evaluation setting (its budgets); default multi-constraint-multi-budget")
@@ -246,6 +246,9 @@ def _add_eval_args(p, episodes=20, seeds=(0, 1, 2), with_out=True):
     p.add_argument("--rtg-samples", type=int, help="X, the number of q_phi samples per step")
     p.add_argument("--max-parallel", type=int, default=4096, help="episodes run at once (memory bound)")
     p.add_argument("--episode-length", type=int, help="cap on episode length (default: the task's time limit)")
+    p.add_argument("--env-batching", choices=ENV_BATCHING, default="vmap",
+                   help="vmap: the env step vectorised over episodes (default); sequential: one row after another "
+                        "(a CPU workaround: jaxlib 0.10.x's batched Cholesky can hang small CPUs, see README)")
     if with_out:
         p.add_argument("--out", help="report directory (default: <model>/../eval)")
 
