@@ -20,7 +20,16 @@ def pytest_addoption(parser):
                      help="also run the tests marked slow (every task compiled, long reference comparisons)")
 
 
+# pytest-xdist (`-n 2 --dist loadgroup` in pyproject): each test module is one group, so that its module-scoped
+# fixtures are built once; modules that share compiled functions (tests/_nav_shared.py) share a group.
+XDIST_GROUPS = {"test_envs_navigation": "navigation", "test_envs_navigation_reference": "navigation"}
+
+
 def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if not any(item.iter_markers("xdist_group")):
+            module = item.module.__name__.rpartition(".")[2]
+            item.add_marker(pytest.mark.xdist_group(XDIST_GROUPS.get(module, module)))
     if config.getoption("--slow") or os.environ.get("COPDT_SLOW") == "1":
         return
     skip = pytest.mark.skip(reason="slow: run with --slow (or COPDT_SLOW=1) for the full fidelity suite")
