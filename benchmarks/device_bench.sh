@@ -17,7 +17,9 @@ LOG=$OUT/bench.jsonl
 export PYTHONUNBUFFERED=1
 if [[ $WHAT == env || $WHAT == all ]]; then
   for t in $ENV_TASKS; do
-    timeout "${WARM_LIMIT:-300}" python benchmarks/env_throughput.py --tasks "$t" --batch 1 256 4096 \
+    # no GPU-memory preallocation: these processes run beside the DT benchmarks (which take 75% of the card)
+    XLA_PYTHON_CLIENT_PREALLOCATE=false timeout "${WARM_LIMIT:-300}" python benchmarks/env_throughput.py \
+      --tasks "$t" --batch 1 256 4096 \
       --compile-only --compile-cache "$CACHE" > "$OUT/warm_$t.log" 2>&1 &
   done
 fi
