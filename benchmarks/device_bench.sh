@@ -5,7 +5,8 @@
 # dt:  DT update at paper size in float32 and bfloat16 (benchmarks/dt_throughput.py) and OSRL's CDT at the
 #      same size on the same card (benchmarks/osrl_cdt.py, needs osrl-lib + torch).
 # env: env steps/s of every velocity robot and four navigation tasks at batch 1, 256, 4096; compiled first in
-#      parallel processes into a persistent cache, then timed one after another on the quiet device.
+#      parallel processes into a persistent cache, then timed one after another on the quiet device
+#      (ENV_TASKS, ENV_STEPS=100, ENV_REPEATS=3; WARM_LIMIT and ENV_LIMIT cap the two phases in seconds).
 # all: both in one call; the env compiles (CPU only) run while the DT benchmarks (GPU-bound, ours first, then
 #      OSRL's) are timed, so that the whole set fits one 10-minute device call.
 set -u
@@ -35,6 +36,6 @@ fi
 wait
 if [[ $WHAT == env || $WHAT == all ]]; then
   timeout "${ENV_LIMIT:-180}" python benchmarks/env_throughput.py --tasks $ENV_TASKS --batch 1 256 4096 \
-    --steps 100 --repeats 3 \
+    --steps "${ENV_STEPS:-100}" --repeats "${ENV_REPEATS:-3}" \
     --compile-cache "$CACHE" | tee -a "$LOG"
 fi
