@@ -154,3 +154,19 @@ def test_cli_help():
     with pytest.raises(SystemExit) as e:
         main(["--help"])
     assert e.value.code == 0
+
+
+def test_copdt_passes_options_first_arguments_to_the_recording_commands(tmp_path, capsys):
+    from train import cli
+
+    with pytest.raises(SystemExit) as e:  # options first: argparse.REMAINDER used to reject these
+        cli.main(["record", "--help"])
+    assert e.value.code == 0 and "--snapshots" in capsys.readouterr().out
+    assert cli._split_passthrough(["--no-compile-cache", "behaviour", "--task", "X", "--seed", "1"]) == (
+        ["--no-compile-cache", "behaviour"], ["--task", "X", "--seed", "1"])
+    assert cli._split_passthrough(["eval", "m", "--tasks", "stats"]) == (["eval", "m", "--tasks", "stats"], [])
+    data = _hand_dataset()
+    path = dsrl_io.write_dataset(tmp_path / "OfflineHandGymnasium-v0-110-62.hdf5", data,
+                                 dsrl_io.compute_constants(data, "HandTask", "Hand", 120))
+    assert cli.main(["--no-compile-cache", "stats", "--no-card", str(path)]) == 0
+    assert json.loads(capsys.readouterr().out)["trajectories"] == 62

@@ -331,20 +331,36 @@ def build_parser() -> argparse.ArgumentParser:
     _add_device_args(d)
     d.set_defaults(func=cmd_demo)
 
-    for name, module, text in (("stats", "train.dataset_card", "dataset cards and the quality bar of DSRL files"),
-                               ("record", "train.record", "record a DSRL-format dataset from behaviour snapshots"),
-                               ("behaviour", "train.ppo_lagrangian", "train a PPO-Lagrangian behaviour agent"),
-                               ("scripted", "train.scripted", "record demo data with scripted behaviour policies"),
-                               ("bundle", "train.bundle", "cut a small demo subset from a recording")):
+    for name, (module, text) in PASSTHROUGH.items():
+        # listed for `copdt --help`; main() hands their arguments to the module's own parser untouched
         x = sub.add_parser(name, help=text, add_help=False)
-        x.add_argument("args", nargs=argparse.REMAINDER)
         x.set_defaults(func=None, module=module)
     return p
+
+
+# subcommands whose arguments (options first included) go unparsed to `<module>.main(argv)`
+PASSTHROUGH = {
+    "stats": ("train.dataset_card", "dataset cards and the quality bar of DSRL files"),
+    "record": ("train.record", "record a DSRL-format dataset from behaviour snapshots"),
+    "behaviour": ("train.ppo_lagrangian", "train a PPO-Lagrangian behaviour agent"),
+    "scripted": ("train.scripted", "record demo data with scripted behaviour policies"),
+    "bundle": ("train.bundle", "cut a small demo subset from a recording"),
+}
+
+
+def _split_passthrough(argv: list[str]) -> tuple[list[str], list[str]]:
+    """(top-level argv up to and including a pass-through subcommand, that subcommand's own arguments).
+    The top-level options are flags, so the first token that is not an option is the subcommand."""
+    for i, token in enumerate(argv):
+        if not token.startswith("-"):
+            return (argv[:i + 1], argv[i + 1:]) if token in PASSTHROUGH else (argv, [])
+    return argv, []
 
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser()
+    argv, module_argv = _split_passthrough(argv)
     args = parser.parse_args(argv)
     _enable_compile_cache(not args.no_compile_cache)
     from copdt_jax.checkpoint import CheckpointError
@@ -355,7 +371,7 @@ def main(argv=None) -> int:
     try:
         if args.func is None:
             import importlib
-            return int(importlib.import_module(args.module).main(args.args) or 0)
+            return int(importlib.import_module(args.module).main(module_argv) or 0)
         args.mesh = _setup_devices(args)
         return args.func(args)
     except (DatasetError, CheckpointError, TrainingDiverged, DistributedInitError, FileExistsError,
