@@ -11,7 +11,7 @@ from _toy_env import toy_spec
 from copdt_jax import dsrl_io
 from train import networks as nets
 from train.dataset_card import dataset_card, dataset_stats, stats_from_returns
-from train.record import grid_filter, main, record
+from train.record import grid_filter, main, record, rollout_snapshots
 from train.snapshots import save_snapshot
 
 T = 12
@@ -86,6 +86,33 @@ def test_record_is_deterministic(recorded, snapshot_dir, tmp_path):
     d2, _ = dsrl_io.read_dataset(other)
     assert d2["observations"].shape != d0["observations"].shape or not np.array_equal(d2["observations"],
                                                                                    d0["observations"])
+
+
+def test_snapshots_of_several_runs_are_pooled(snapshot_dir, tmp_path):
+    other = tmp_path / "other_run"
+    for u, width in ((0, 8), (10, 4)):  # the second snapshot has another network: rejected when pooled
+        params = nets.make_networks(2, 2, (width,), "tanh").init(jax.random.PRNGKey(7 + u))
+        norm = nets.normaliser_init(2)
+        save_snapshot(other, jax.device_get({"actor": params["actor"], "obs_norm": {
+            "mean": norm.mean, "var": norm.var, "count": norm.count}}), {
+            "task": SPEC.name, "update": u, "observation_size": 2, "action_size": 2, "hidden_sizes": [width],
+            "activation": "tanh", "obs_clip": 10.0, "episode_length": T})
+    with pytest.raises(ValueError, match="hidden_sizes"):
+        rollout_snapshots(SPEC, [snapshot_dir, other], verbose=False)
+    (other / "snapshot_0000010.npz").unlink()
+    kw = dict(episodes_per_snapshot=3, noise_levels=(0.0, 0.5), verbose=False)
+    one, info1, paths1, _ = rollout_snapshots(SPEC, snapshot_dir, **kw)
+    pooled, info2, paths2, _ = rollout_snapshots(SPEC, [snapshot_dir, other], max_episodes_per_call=6, **kw)
+    assert len(paths1) == 3 and paths2 == paths1 + [other / "snapshot_0000000.npz"]
+    assert len(one) == 3 * 2 * 3 and len(pooled) == 4 * 2 * 3 and info2[:len(info1)] == info1
+    for a, b in zip(one, pooled):  # the first run's episodes do not depend on what is pooled after it
+        for k in a:
+            np.testing.assert_array_equal(a[k], b[k])
+    assert not np.array_equal(pooled[-1]["actions"], pooled[len(one) - 1]["actions"])
+    with pytest.raises(ValueError, match="twice"):
+        rollout_snapshots(SPEC, [snapshot_dir, snapshot_dir], verbose=False)
+    with pytest.raises(FileNotFoundError, match="nowhere"):
+        rollout_snapshots(SPEC, [snapshot_dir, tmp_path / "nowhere"], verbose=False)
 
 
 def test_grid_filter_thins_bins_and_is_deterministic():

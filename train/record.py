@@ -2,7 +2,8 @@
 
     path = record("HopperVelocityV1", "runs/behaviour/hopper", "data/", seed=0)
 
-1. Every snapshot of `snapshot_dir` acts for `episodes_per_snapshot` episodes at each action-noise level
+1. Every snapshot of `snapshot_dir` (one directory, or several: the runs of several behaviour agents, e.g.
+   different seeds or cost-limit schedules, pooled as DSRL pooled its agents) acts for `episodes_per_snapshot` episodes at each action-noise level
    (noise sigma: the action is clip(mean + N(0, sigma^2), -1, 1); 0.0 is the deterministic policy). Episodes
    run in parallel (vmap over snapshots x noise levels x episodes, `lax.scan` over the time limit); an
    episode ends at its first termination (`terminals`) or at the time limit (`timeouts`, only when not
@@ -151,23 +152,37 @@ def _sha256(path: pathlib.Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
+def snapshot_paths(snapshot_dir) -> list[pathlib.Path]:
+    """The snapshots of one directory or of several (in the order given, each in training order)."""
+    dirs = [snapshot_dir] if isinstance(snapshot_dir, (str, pathlib.Path)) else list(snapshot_dir)
+    if not dirs:
+        raise ValueError("snapshot_dir: expected a directory or a non-empty list of directories")
+    paths = []
+    for d in dirs:
+        found = list_snapshots(d)
+        if not found:
+            raise FileNotFoundError(f"no snapshot_*.npz in {d}")
+        paths += found
+    if len({q.resolve() for q in paths}) != len(paths):
+        raise ValueError(f"snapshot_dir: the same snapshot is listed twice in {[str(d) for d in dirs]}")
+    return paths
+
+
 def rollout_snapshots(task, snapshot_dir, *, seed: int = 0, episodes_per_snapshot: int = 10,
                       noise_levels: Sequence[float] = (0.0, 0.2), max_episodes_per_call: int = 4096,
                       verbose: bool = True):
-    """Rolls out every snapshot; returns (trajectories: list of dicts of step arrays, per-trajectory info
-    [(snapshot_index, noise_index, episode_index)], snapshot paths, spec)."""
+    """Rolls out every snapshot (of one directory or several); returns (trajectories: list of dicts of step
+    arrays, per-trajectory info [(snapshot_index, noise_index, episode_index)], snapshot paths, spec)."""
     spec, env = resolve_task(task)
-    paths = list_snapshots(snapshot_dir)
-    if not paths:
-        raise FileNotFoundError(f"no snapshot_*.npz in {snapshot_dir}")
+    paths = snapshot_paths(snapshot_dir)
     loaded = [load_snapshot(p) for p in paths]
     meta0 = loaded[0][1]
     for (_, meta), p in zip(loaded, paths):
         for k in ("task", "observation_size", "action_size", "hidden_sizes", "activation"):
             if meta[k] != meta0[k]:
-                raise ValueError(f"{p}: {k}={meta[k]!r} differs from {paths[0].name}'s {meta0[k]!r}")
+                raise ValueError(f"{p}: {k}={meta[k]!r} differs from {paths[0]}'s {meta0[k]!r}")
     if meta0["task"] != spec.name:
-        raise ValueError(f"snapshots in {snapshot_dir} are for {meta0['task']!r}, not {spec.name!r}")
+        raise ValueError(f"snapshots in {paths[0].parent} are for {meta0['task']!r}, not {spec.name!r}")
     networks = nets.make_networks(meta0["observation_size"], meta0["action_size"], meta0["hidden_sizes"],
                                   meta0["activation"])
     noise = np.asarray(noise_levels, np.float32)
@@ -228,7 +243,7 @@ def record(task, snapshot_dir, out_path, seed: int = 0, episodes_per_snapshot: i
         "grid": list(grid), "max_per_bin": int(max_per_bin), "cost_max": cost_max,
         "reward_range": list(reward_range), "episodes_rolled_out": len(trajs), "trajectories_kept": len(kept),
         "transitions": int(len(data["rewards"])), "constants": consts.to_attrs(),
-        "snapshots": [{"file": p.name, "sha256": _sha256(p)} for p in paths],
+        "snapshots": [{"dir": str(p.parent), "file": p.name, "sha256": _sha256(p)} for p in paths],
         "kept": [list(info[i]) for i in kept],
     }
     out_path.with_suffix(".json").write_text(json.dumps(manifest, indent=1) + "\n")
@@ -253,7 +268,9 @@ def main(argv=None) -> int:
                     "return) space and write a DSRL-format HDF5 dataset with its card and quality stats. "
                     "Deterministic given the snapshots and --seed.")
     p.add_argument("--task", required=True, help="task name, e.g. HopperVelocityV1")
-    p.add_argument("--snapshots", required=True, help="directory of snapshot_*.npz/.json (train.ppo_lagrangian)")
+    p.add_argument("--snapshots", required=True, nargs="+", metavar="DIR",
+                   help="directory of snapshot_*.npz/.json (train.ppo_lagrangian); several directories (several "
+                        "behaviour runs) are pooled into one dataset")
     p.add_argument("--out", required=True, help="output directory (DSRL file name) or an explicit .hdf5 path")
     p.add_argument("--seed", type=int, default=0, help="seed of the rollouts and of the filter (default 0)")
     p.add_argument("--episodes-per-snapshot", type=int, default=10, help="episodes per snapshot and noise level")
