@@ -1,13 +1,14 @@
 """Train behaviour agents and record the offline datasets of several tasks, one command.
 
     python benchmarks/record_all.py --tasks HopperVelocityV1,HalfCheetahVelocityV1 --out data/ \
-        --runs runs/behaviour --seed 0            # train (GPU preset) + record + cards
+        --runs runs/behaviour --seeds 0 1         # train (GPU preset, one agent per seed) + record + cards
     python benchmarks/record_all.py --tasks HopperVelocityV1 --out data/ --runs runs/behaviour --skip-train
                                                  # regenerate the datasets from the kept snapshots
 
-Each task: `train.ppo_lagrangian.train_behaviour` writes snapshots to <runs>/<task>/seed<seed>/, then
-`train.record.record` writes <out>/<EnvId>-<max_cost>-<n_traj>.hdf5 (+ .json manifest, .md card, .png).
-Regeneration is deterministic given the snapshots and the seed. Prints a JSON summary of the quality bar.
+Each task: `train.ppo_lagrangian.train_behaviour` writes snapshots to <runs>/<task>/seed<seed>/ for every
+seed of --seeds, then `train.record.record` pools the snapshots of all those runs (as DSRL pooled its runs)
+and writes <out>/<EnvId>-<max_cost>-<n_traj>.hdf5 (+ .json manifest, .md card, .png), seeded with the first
+seed. Regeneration is deterministic given the snapshots and the seeds. Prints a JSON summary of the quality bar.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from train.dataset_card import dataset_stats  # noqa: E402
 from train.ppo_config import field_parser, task_config  # noqa: E402
 from train.ppo_lagrangian import train_behaviour  # noqa: E402
 from train.record import record  # noqa: E402
+from train.snapshots import list_snapshots  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -30,7 +32,8 @@ def main(argv=None) -> int:
     p.add_argument("--tasks", required=True, help="comma-separated task names")
     p.add_argument("--out", default="data", help="dataset directory (default data/)")
     p.add_argument("--runs", default="runs/behaviour", help="snapshot root (default runs/behaviour)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seeds", type=int, nargs="+", default=[0],
+                   help="one behaviour agent per seed, pooled; the first seeds the recording (default 0)")
     p.add_argument("--preset", choices=("cpu", "gpu"), default="gpu")
     p.add_argument("--skip-train", action="store_true", help="only record from existing snapshots")
     p.add_argument("--episodes-per-snapshot", type=int, default=20)
@@ -51,10 +54,17 @@ def main(argv=None) -> int:
             p.error(f"--ppo expects FIELD=VALUE with a PPOLagConfig field, got {item!r}: {e}")
     summary = {}
     for task in [t for t in a.tasks.split(",") if t]:
-        snaps = pathlib.Path(a.runs) / task / f"seed{a.seed}"
+        runs = [pathlib.Path(a.runs) / task / f"seed{seed}" for seed in a.seeds]
         if not a.skip_train:
-            train_behaviour(task, snaps, task_config(task, a.preset, **overrides), seed=a.seed)
-        path = record(task, snaps, a.out, seed=a.seed, episodes_per_snapshot=a.episodes_per_snapshot,
+            for seed, snaps in zip(a.seeds, runs):
+                train_behaviour(task, snaps, task_config(task, a.preset, **overrides), seed=seed)
+        else:  # regeneration after a cut-off training: the runs that got as far as a snapshot
+            missing = [r for r in runs if not list_snapshots(r)]
+            if missing and len(missing) < len(runs):
+                print(f"[{task}] no snapshots in {', '.join(map(str, missing))}: recording from the other runs",
+                      file=sys.stderr)
+                runs = [r for r in runs if r not in missing]
+        path = record(task, runs, a.out, seed=a.seeds[0], episodes_per_snapshot=a.episodes_per_snapshot,
                       noise_levels=tuple(float(x) for x in a.noise_levels.split(",")),
                       max_per_bin=a.max_per_bin, overwrite=a.overwrite)
         s = dataset_stats(path)
