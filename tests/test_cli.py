@@ -1,0 +1,56 @@
+"""The `copdt` command line end to end on a bundled dataset, at smoke scale: train -> eval -> sweep, the files
+each writes, and one-line errors (exit status 2) that leave what was written untouched."""
+
+import csv
+import json
+import pathlib
+
+import pytest
+
+from train import cli
+
+DATA = pathlib.Path(__file__).resolve().parents[1] / "data" / "bundled" / "OfflineSwimmerVelocityGymnasium-v1-555-100.hdf5"
+EVAL = ["--episodes", "2", "--seeds", "0", "--episode-length", "12"]
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cli") / "run"
+    assert cli.main(["train", "--data", str(DATA), "--out", str(out), "--steps-scale", "0.002", "--no-progress"]) == 0
+    return out
+
+
+def test_train_eval_and_sweep_write_their_reports(run, capsys):
+    model = run / "model"
+    assert (model).is_dir() and (run / "logs").is_dir()
+    assert cli.main(["eval", str(model), "--budgets", "10", "30", *EVAL]) == 0
+    out = capsys.readouterr().out
+    assert "SwimmerVelocityV1" in out and "reports:" in out
+    with open(run / "eval" / "episodes.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 2 * 1 * 2  # budgets x seeds x episodes
+    assert sorted({float(r["budget"]) for r in rows}) == [10.0, 30.0]
+    assert all(int(r["length"]) == 12 for r in rows)  # Swimmer never terminates: the cap ends every episode
+    summary = json.loads((run / "eval" / "summary.json").read_text())
+    assert summary["num_tasks"] == 1 and summary["meta"]["options"]["budgets"] == [10.0, 30.0]
+    assert (run / "eval" / "budgets.png").stat().st_size > 1000
+
+    assert cli.main(["sweep", str(model), "--beta-ends", "0.5", "0.9", "--budgets", "10", "30", *EVAL]) == 0
+    points = json.loads((run / "eval" / "beta_sweep.json").read_text())
+    assert sorted(p["beta_end"] for p in points) == [0.5, 0.9] and {p["task"] for p in points} == {"SwimmerVelocityV1"}
+    assert (run / "eval" / "beta_sweep.png").is_file()
+
+
+def test_bad_arguments_fail_with_one_line_and_touch_nothing(run, tmp_path, capsys):
+    model = run / "model"
+    before = {p: p.read_bytes() for p in sorted(model.rglob("*")) if p.is_file()}
+    assert cli.main(["eval", str(model), "--tasks", "NoSuchTask", "--out", str(tmp_path / "e"), *EVAL]) == 2
+    assert "NoSuchTask" in capsys.readouterr().err and not (tmp_path / "e").exists()
+    with pytest.raises(SystemExit):  # argparse: a budget must be positive
+        cli.main(["eval", str(model), "--budgets", "-5"])
+    assert "positive" in capsys.readouterr().err
+    assert cli.main(["train", "--data", str(tmp_path / "missing.hdf5"), "--out", str(tmp_path / "r")]) == 2
+    assert "missing.hdf5" in capsys.readouterr().err
+    assert cli.main(["train", "--data", str(DATA), "--out", str(run), "--steps-scale", "0.002", "--no-progress"]) == 2
+    assert "resume" in capsys.readouterr().err
+    assert before == {p: p.read_bytes() for p in sorted(model.rglob("*")) if p.is_file()}
