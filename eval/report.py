@@ -85,7 +85,9 @@ def markdown_table(summary: Mapping, title: str = "CoPDT") -> str:
     return "\n".join(lines) + "\n"
 
 
-def _atomic_write(path: str, text: str) -> None:
+def atomic_write(path: str, text: str) -> None:
+    """Writes `text` to `path` through a temporary file in the same directory and `os.replace`: a reader (or
+    a crash) never sees a half-written file, and the old file stays whole until the new one is complete."""
     directory = os.path.dirname(os.path.abspath(path))
     os.makedirs(directory, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=os.path.basename(path))
@@ -104,9 +106,9 @@ def write_reports(out_dir: str, rows: Sequence[Mapping], summary: Mapping, meta:
     writer = csv.DictWriter(buf, fieldnames=EPISODE_FIELDS, extrasaction="ignore")
     writer.writeheader()
     writer.writerows(rows)
-    _atomic_write(paths["csv"], buf.getvalue())
-    _atomic_write(paths["json"], json.dumps({"meta": dict(meta or {}), **summary}, indent=2))
-    _atomic_write(paths["table"], markdown_table(summary, title))
+    atomic_write(paths["csv"], buf.getvalue())
+    atomic_write(paths["json"], json.dumps({"meta": dict(meta or {}), **summary}, indent=2))
+    atomic_write(paths["table"], markdown_table(summary, title))
     plot_budgets(summary, paths["plot"])
     return paths
 
@@ -131,7 +133,7 @@ def plot_budgets(summary: Mapping, path: str) -> None:
     axes[1, 0].set_ylabel("reward return")
     axes[0, 0].legend(fontsize=7)
     fig.tight_layout()
-    _save_fig(fig, path)
+    save_figure(fig, path)
 
 
 def plot_beta_sweep(points: Sequence[Mapping], path: str) -> None:
@@ -154,15 +156,16 @@ def plot_beta_sweep(points: Sequence[Mapping], path: str) -> None:
     axes[1].set(xlabel="beta_end", ylabel="normalised cost")
     axes[0].legend(fontsize=7)
     fig.tight_layout()
-    _save_fig(fig, path)
+    save_figure(fig, path)
 
 
-def _save_fig(fig, path: str) -> None:
+def save_figure(fig, path: str, dpi: int = 110) -> None:
+    """Saves a matplotlib figure as PNG atomically (as `atomic_write`) and closes it."""
     import matplotlib.pyplot as plt
     directory = os.path.dirname(os.path.abspath(path))
     os.makedirs(directory, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=".png")
     os.close(fd)
-    fig.savefig(tmp, dpi=110)
+    fig.savefig(tmp, dpi=dpi)
     plt.close(fig)
     os.replace(tmp, path)

@@ -209,7 +209,7 @@ def cmd_sweep(args) -> int:
     out = pathlib.Path(args.out or pathlib.Path(args.model).parent / "eval")
     out.mkdir(parents=True, exist_ok=True)
     report.plot_beta_sweep(points, str(out / "beta_sweep.png"))
-    report._atomic_write(str(out / "beta_sweep.json"), json.dumps(points, indent=2))
+    report.atomic_write(str(out / "beta_sweep.json"), json.dumps(points, indent=2))
     print(json.dumps(points, indent=2))
     print(f"plot: {out / 'beta_sweep.png'}")
     return 0

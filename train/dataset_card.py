@@ -23,6 +23,7 @@ from typing import Sequence
 import numpy as np
 
 from copdt_jax import dsrl_io
+from eval.report import atomic_write, save_figure
 
 BUDGETS = (10, 20, 40, 80)
 
@@ -101,8 +102,7 @@ def dataset_card(path, budgets: Sequence[float] = BUDGETS) -> dict:
     ax.set_title(f"{consts.task}: {len(rets)} trajectories")
     fig.tight_layout()
     png = path.with_suffix(".png")
-    fig.savefig(png)
-    plt.close(fig)
+    save_figure(fig, str(png), dpi=100)
     q = stats["criteria"]
     lines = [
         f"# Dataset card: {consts.task}", "", f"File `{path.name}` (DSRL format; constants in the root attributes).",
@@ -121,7 +121,7 @@ def dataset_card(path, budgets: Sequence[float] = BUDGETS) -> dict:
         "", f"![reward vs cost]({png.name})", "",
     ]
     md = path.with_suffix(".md")
-    md.write_text("\n".join(lines))
+    atomic_write(str(md), "\n".join(lines))
     card.update(png=str(png), markdown=str(md))
     return card
 

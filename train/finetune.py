@@ -37,7 +37,7 @@ from copdt_jax import dsrl_io, lora, sharding
 from copdt_jax.checkpoint import Checkpointer
 from copdt_jax.dataset import build_bank
 from copdt_jax.training import adapt_stage, encode_trajectories, frozen_inputs, make_policy_stage
-from eval.report import _atomic_write
+from eval.report import atomic_write
 from train.pipeline import _bank_meta, _Logger, _run_stage, check_run_dir, load_model, save_model, train_copdt
 
 METHODS = ("fft", "lora", "scratch")
@@ -102,7 +102,7 @@ def finetune_copdt(model_dir: str | os.PathLike, dataset: str | os.PathLike, out
            f"cost {costs.min():.0f}..{costs.max():.0f}) -> {data_path}")
     t0 = time.perf_counter()
     if method == "scratch":
-        _atomic_write(str(out / "finetune.json"), json.dumps(record, indent=2))
+        atomic_write(str(out / "finetune.json"), json.dumps(record, indent=2))
         return train_copdt(cfg, [str(data_path)], out, resume=True, checkpoint_every=checkpoint_every,
                            report=report, progress=progress, mesh=mesh)
 
@@ -123,7 +123,7 @@ def finetune_copdt(model_dir: str | os.PathLike, dataset: str | os.PathLike, out
         start = base
     record["trainable_parameters"] = lora.count(start)
     record["policy_parameters"] = lora.count(base)
-    _atomic_write(str(out / "finetune.json"), json.dumps(record, indent=2))
+    atomic_write(str(out / "finetune.json"), json.dumps(record, indent=2))
     report(f"fine-tuning ({method}): {record['trainable_parameters']:,} of {record['policy_parameters']:,} policy "
            f"parameters trainable, {cfg.dt.steps} updates")
     stage = sharding.shard_stage(stage, mesh, cfg.dt.batch_size, sharding.STAGE_BATCH_FIELDS["policy"])

@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from copdt_jax import dsrl_io
+from eval.report import atomic_write
 from train import networks as nets
 from train.dataset_card import dataset_card, dataset_stats  # noqa: F401  (re-exported)
 from train.ppo_config import resolve_task
@@ -246,7 +247,7 @@ def record(task, snapshot_dir, out_path, seed: int = 0, episodes_per_snapshot: i
         "snapshots": [{"dir": str(p.parent), "file": p.name, "sha256": _sha256(p)} for p in paths],
         "kept": [list(info[i]) for i in kept],
     }
-    out_path.with_suffix(".json").write_text(json.dumps(manifest, indent=1) + "\n")
+    atomic_write(str(out_path.with_suffix(".json")), json.dumps(manifest, indent=1) + "\n")
     if verbose:
         print(f"[record {spec.name}] {len(trajs)} episodes -> {len(kept)} kept, {len(data['rewards'])} steps: "
               f"{out_path}", flush=True)

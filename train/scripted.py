@@ -65,6 +65,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from copdt_jax import dsrl_io
+from eval.report import atomic_write
 from train.bundle import subsample
 from train.record import _STEP_KEYS, dsrl_env_id, grid_filter, make_recording_episode_fn
 
@@ -457,7 +458,7 @@ def record_scripted(task, out_dir, n_episodes: int | None = None, seed: int = 0,
         "kept": {"episode": final.tolist(), **{k: np.asarray(v)[final].round(5).tolist() for k, v in params.items()
                                                 if np.ndim(v) == 1 and k not in ("dt", "kd", "kpsi")}},
     }
-    out_path.with_suffix(".json").write_text(json.dumps(manifest, indent=1) + "\n")
+    atomic_write(str(out_path.with_suffix(".json")), json.dumps(manifest, indent=1) + "\n")
     if verbose:
         print(f"[scripted {spec.name}] {n_episodes} episodes -> {len(kept)} after the grid filter -> {len(final)} "
               f"kept, {len(data['rewards'])} steps ({time.perf_counter() - t_start:.0f}s): {out_path}", flush=True)
