@@ -8,6 +8,7 @@ A task is *safe* when its normalised cost, averaged over the setting's budgets (
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import os
@@ -85,15 +86,27 @@ def markdown_table(summary: Mapping, title: str = "CoPDT") -> str:
     return "\n".join(lines) + "\n"
 
 
-def atomic_write(path: str, text: str) -> None:
-    """Writes `text` to `path` through a temporary file in the same directory and `os.replace`: a reader (or
-    a crash) never sees a half-written file, and the old file stays whole until the new one is complete."""
+@contextlib.contextmanager
+def _replaced_atomically(path: str, suffix: str):
+    """Yields a temporary path in `path`'s directory; on success it replaces `path` (`os.replace`), on an
+    exception it is removed: a reader (or a crash) never sees a half-written file, and the old file stays
+    whole until the new one is complete."""
     directory = os.path.dirname(os.path.abspath(path))
     os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=os.path.basename(path))
-    with os.fdopen(fd, "w") as f:
+    fd, tmp = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=suffix)
+    os.close(fd)
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def atomic_write(path: str, text: str) -> None:
+    """Writes `text` to `path` atomically (see `_replaced_atomically`)."""
+    with _replaced_atomically(path, os.path.basename(path)) as tmp, open(tmp, "w") as f:
         f.write(text)
-    os.replace(tmp, path)
 
 
 def write_reports(out_dir: str, rows: Sequence[Mapping], summary: Mapping, meta: Mapping | None = None,
@@ -162,10 +175,6 @@ def plot_beta_sweep(points: Sequence[Mapping], path: str) -> None:
 def save_figure(fig, path: str, dpi: int = 110) -> None:
     """Saves a matplotlib figure as PNG atomically (as `atomic_write`) and closes it."""
     import matplotlib.pyplot as plt
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=".png")
-    os.close(fd)
-    fig.savefig(tmp, dpi=dpi)
+    with _replaced_atomically(path, ".png") as tmp:
+        fig.savefig(tmp, dpi=dpi, format="png")
     plt.close(fig)
-    os.replace(tmp, path)

@@ -3,11 +3,12 @@
     path = record("HopperVelocityV1", "runs/behaviour/hopper", "data/", seed=0)
 
 1. Every snapshot of `snapshot_dir` (one directory, or several: the runs of several behaviour agents, e.g.
-   different seeds or cost-limit schedules, pooled as DSRL pooled its agents) acts for `episodes_per_snapshot` episodes at each action-noise level
-   (noise sigma: the action is clip(mean + N(0, sigma^2), -1, 1); 0.0 is the deterministic policy). Episodes
-   run in parallel (vmap over snapshots x noise levels x episodes, `lax.scan` over the time limit); an
-   episode ends at its first termination (`terminals`) or at the time limit (`timeouts`, only when not
-   terminated); the env state is frozen after the end and those steps are dropped.
+   different seeds or cost-limit schedules, pooled as DSRL pooled its agents) acts for
+   `episodes_per_snapshot` episodes at each action-noise level (noise sigma: the action is
+   clip(mean + N(0, sigma^2), -1, 1); 0.0 is the deterministic policy). Episodes run in parallel (vmap
+   over snapshots x noise levels x episodes, `lax.scan` over the time limit); an episode ends at its first
+   termination (`terminals`) or at the time limit (`timeouts`, only when not terminated); the env state is
+   frozen after the end and those steps are dropped.
 2. All trajectories are pooled and grid-filtered in (cost return, reward return) space (`grid_filter`, as
    DSRL's 60 x 50 filter: dense bins are thinned to `max_per_bin` at random).
 3. The kept trajectories (in snapshot, noise, episode order) are written with `copdt_jax.dsrl_io` as
