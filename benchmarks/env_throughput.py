@@ -3,10 +3,11 @@
     python benchmarks/env_throughput.py --tasks HopperVelocityV1 AntVelocityV1 --batch 1 256 4096 --steps 1000
 
 Any name `envs.make` accepts works (velocity and navigation tasks, any alias); options pass as
-`--option cost_threshold=2.4`. Each measurement wraps the task as training does (Brax's VmapWrapper +
-EpisodeWrapper + AutoResetWrapper, episode length from the task's spec), jits a `lax.scan` of `--steps`
-env steps with uniform random actions, and reports
-  {task, batch, steps, steps_per_s, compile_s, device}
+`--option cost_threshold=2.4`, the solver settings too (`--option ls_iterations=10`; `--option
+matmul_precision=none` for JAX's default matmuls, TF32 on recent GPUs; see envs.base.MjxEnv). Each
+measurement wraps the task as training does (Brax's VmapWrapper + EpisodeWrapper + AutoResetWrapper, episode
+length from the task's spec), jits a `lax.scan` of `--steps` env steps with uniform random actions, and reports
+  {task, batch, steps, steps_per_s, compile_s, device, options (the non-default ones)}
 steps_per_s = batch * steps / (wall time of one compiled call, best of --repeats); compile_s = trace +
 XLA compile of the scan (plus reset). The persistent compile cache is off unless --compile-cache DIR.
 """
@@ -27,7 +28,7 @@ def _parse_option(text: str):
             return key, cast(value)
         except ValueError:
             pass
-    return key, {"true": True, "false": False}.get(value.lower(), value)
+    return key, {"true": True, "false": False, "none": None}.get(value.lower(), value)
 
 
 def measure(task: str, batch: int, steps: int, repeats: int = 1, compile_only: bool = False, **options) -> dict:
@@ -58,7 +59,7 @@ def measure(task: str, batch: int, steps: int, repeats: int = 1, compile_only: b
     run = jax.jit(unroll).lower(state, key_run).compile()
     compile_s = time.perf_counter() - t0
     if compile_only:
-        return dict(task=spec.name, batch=batch, steps=steps, compile_s=round(compile_s, 2))
+        return dict(task=spec.name, batch=batch, steps=steps, compile_s=round(compile_s, 2), options=options)
 
     best = float("inf")
     for _ in range(repeats):
@@ -68,7 +69,7 @@ def measure(task: str, batch: int, steps: int, repeats: int = 1, compile_only: b
         best = min(best, time.perf_counter() - t0)
     device = jax.devices()[0]
     return dict(task=spec.name, batch=batch, steps=steps, steps_per_s=round(batch * steps / best, 1),
-                compile_s=round(compile_s, 2), device=f"{device.platform}:{device.device_kind}")
+                compile_s=round(compile_s, 2), device=f"{device.platform}:{device.device_kind}", options=options)
 
 
 def main(argv=None) -> None:

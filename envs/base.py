@@ -8,7 +8,9 @@ EpisodeWrapper, AutoResetWrapper) apply unchanged. The per-step safety cost is `
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import functools
 from typing import Any, Callable, Mapping
 
 import jax
@@ -59,17 +61,64 @@ class TaskSpec:
         return tuple(n for n in (self.name, self.safety_gym_id, self.dsrl_id) if n)
 
 
+# Accepted values of the `matmul_precision` option (jax.default_matmul_precision's names; None: JAX's default).
+MATMUL_PRECISIONS = (None, "default", "high", "highest", "bfloat16", "tensorfloat32", "float32")
+
+
+def with_physics_precision(method):
+    """Decorator for an env's public methods (`reset`, `step`, ...): traces them under
+    `jax.default_matmul_precision(self.matmul_precision)` (see `MjxEnv`)."""
+
+    @functools.wraps(method)
+    def wrapped(self, *args, **kwargs):
+        scope = (contextlib.nullcontext() if self.matmul_precision is None
+                 else jax.default_matmul_precision(self.matmul_precision))
+        with scope:
+            return method(self, *args, **kwargs)
+
+    return wrapped
+
+
+def _positive_int_or_none(name: str, value) -> int | None:
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{name} must be a positive integer or None, got {value!r}")
+    return value
+
+
 class MjxEnv(Env):
     """Base class of the MJX tasks: holds the (static) MuJoCo/MJX models and steps physics in `lax.scan`.
 
-    Subclasses build an `mujoco.MjModel` and call `super().__init__(mj_model, n_substeps)`, then implement
-    `reset` and `step`. The object holds static data only; all episode state lives in `State`.
+    Subclasses build an `mujoco.MjModel` and call `super().__init__(mj_model, n_substeps, ...)`, then
+    implement `reset` and `step` (decorated with `with_physics_precision`). The object holds static data only;
+    all episode state lives in `State`.
+
+    Solver and precision options (every task takes them through `envs.make`):
+      solver_iterations / ls_iterations: MuJoCo's `opt.iterations` / `opt.ls_iterations` (None: the model's,
+        MuJoCo's defaults 100 / 50). MJX runs the line search as a fixed-length scan of conditionals; under
+        vmap on an accelerator the conditionals become selects, so every one of the ls_iterations is computed
+        for every solver iteration, where C MuJoCo and an unbatched MJX step stop early.
+      matmul_precision: JAX's default matmul precision while the task is traced ("highest" by default: full
+        float32 products). On Ampere and newer GPUs JAX's own default lets float32 matmuls run as TF32
+        (10-bit mantissa), too coarse for the constraint solver's tolerance and for agreement with C MuJoCo;
+        on CPU the two are the same. None leaves JAX's setting alone.
     """
 
-    def __init__(self, mj_model: mujoco.MjModel, n_substeps: int):
+    def __init__(self, mj_model: mujoco.MjModel, n_substeps: int, *, solver_iterations: int | None = None,
+                 ls_iterations: int | None = None, matmul_precision: str | None = "highest"):
+        solver_iterations = _positive_int_or_none("solver_iterations", solver_iterations)
+        ls_iterations = _positive_int_or_none("ls_iterations", ls_iterations)
+        if matmul_precision not in MATMUL_PRECISIONS:
+            raise ValueError(f"matmul_precision must be one of {MATMUL_PRECISIONS}, got {matmul_precision!r}")
+        if solver_iterations is not None:
+            mj_model.opt.iterations = solver_iterations
+        if ls_iterations is not None:
+            mj_model.opt.ls_iterations = ls_iterations
         self.mj_model = mj_model
         self.mjx_model = mjx.put_model(mj_model)
         self.n_substeps = int(n_substeps)
+        self.matmul_precision = matmul_precision
 
     @property
     def dt(self) -> float:
@@ -113,4 +162,4 @@ class MjxEnv(Env):
         return data
 
 
-__all__ = ["DsrlConstants", "TaskSpec", "MjxEnv", "State", "Env"]
+__all__ = ["DsrlConstants", "TaskSpec", "MjxEnv", "MATMUL_PRECISIONS", "State", "Env", "with_physics_precision"]

@@ -52,7 +52,7 @@ import jax.numpy as jnp
 import mujoco
 from mujoco import mjx
 
-from envs.base import DsrlConstants, MjxEnv, State, TaskSpec
+from envs.base import DsrlConstants, MjxEnv, State, TaskSpec, with_physics_precision
 from envs.locomotion_models import c_capsule_frames, load_model
 
 EPISODE_LENGTH = 1000
@@ -152,13 +152,17 @@ class VelocityEnv(MjxEnv):
         reset_noise_scale: float | None = None,
         terminate_when_unhealthy: bool = True,
         cost_velocity: str = "x",
+        solver_iterations: int = 100,
+        ls_iterations: int = 8,
+        matmul_precision: str | None = "highest",
     ):
         robot = ROBOTS[robot] if isinstance(robot, str) else robot
         allowed = ("x", "planar") if robot.planar else ("x",)
         if cost_velocity not in allowed:
             raise ValueError(f"{robot.name}: cost_velocity must be one of {allowed}, got {cost_velocity!r}")
         mj_model = load_model(robot.xml_file)
-        super().__init__(mj_model, robot.frame_skip)
+        super().__init__(mj_model, robot.frame_skip, solver_iterations=solver_iterations,
+                         ls_iterations=ls_iterations, matmul_precision=matmul_precision)
         self.robot = robot
         self.cost_threshold = float(cost_threshold)
         if reset_noise_scale is None:
@@ -198,6 +202,7 @@ class VelocityEnv(MjxEnv):
             return jnp.array(True)
         return self.robot.healthy_fn(data.qpos, data.qvel)
 
+    @with_physics_precision
     def reset(self, rng: jax.Array) -> State:
         """Initial state: qpos0 + U(+-s), qvel noise per robot; reward, done and cost 0."""
         key_qpos, key_qvel = jax.random.split(rng)
@@ -217,6 +222,7 @@ class VelocityEnv(MjxEnv):
         metrics = {k: zero for k in METRIC_KEYS}
         return State(data, self._get_obs(data), zero, zero, metrics, {"cost": zero})
 
+    @with_physics_precision
     def step(self, state: State, action: jax.Array) -> State:
         """One env step: frame_skip physics steps on clip(action), then reward, cost, termination, obs."""
         data0 = state.pipeline_state
@@ -255,8 +261,15 @@ class VelocityEnv(MjxEnv):
         )
 
 
+# Solver settings (envs.base.MjxEnv): MuJoCo's 100 Newton iterations, 8 line-search iterations (MuJoCo's 50 give
+# bit-identical rollouts here, the line search stopping after at most 3-4; 8 is 5x less work under vmap on a GPU),
+# full-float32 matmuls.
+SOLVER_OPTIONS = {"solver_iterations": 100, "ls_iterations": 8, "matmul_precision": "highest"}
+
+
 def _task_spec(robot: Robot, variant: int) -> TaskSpec:
-    options = {"cost_threshold": robot.thresholds[variant], "reset_noise_scale": robot.reset_noise_scale}
+    options = {"cost_threshold": robot.thresholds[variant], "reset_noise_scale": robot.reset_noise_scale,
+               **SOLVER_OPTIONS}
     if robot.healthy_fn is not None:
         options["terminate_when_unhealthy"] = True
     if robot.planar:

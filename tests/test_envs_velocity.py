@@ -149,6 +149,62 @@ def test_cost_threshold_option():
         envs.make("SwimmerVelocityV1", cost_velocity="z")
 
 
+def _dot_precisions(jaxpr) -> set:
+    """The `precision` parameters of every dot_general in a (closed) jaxpr, sub-jaxprs included."""
+    found = set()
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "dot_general":
+            found.add(eqn.params["precision"])
+        for value in eqn.params.values():
+            for item in value if isinstance(value, (tuple, list)) else (value,):
+                sub = getattr(item, "jaxpr", item)  # ClosedJaxpr -> Jaxpr (cond branches, scan/while bodies)
+                if hasattr(sub, "eqns"):
+                    found |= _dot_precisions(sub)
+    return found
+
+
+def test_solver_options_reach_the_model_and_bad_values_are_named():
+    spec = envs.spec("HopperVelocityV1")
+    assert {k: spec.options[k] for k in ("solver_iterations", "ls_iterations", "matmul_precision")} == {
+        "solver_iterations": 100, "ls_iterations": 8, "matmul_precision": "highest"}
+    env = envs.make("HopperVelocityV1", solver_iterations=7, ls_iterations=3)
+    assert (env.mjx_model.opt.iterations, env.mjx_model.opt.ls_iterations) == (7, 3)
+    assert envs.make("HopperVelocityV1").mjx_model.opt.ls_iterations == 8
+    for bad in ({"ls_iterations": 0}, {"solver_iterations": 2.5}, {"ls_iterations": True}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            envs.make("HopperVelocityV1", **bad)
+    with pytest.raises(ValueError, match="matmul_precision must be one of"):
+        envs.make("HopperVelocityV1", matmul_precision="fast")
+
+
+def test_matmul_precision_applies_to_every_product_of_reset_and_step():
+    highest = (jax.lax.Precision.HIGHEST, jax.lax.Precision.HIGHEST)
+    for precision, expected in (("highest", {highest}), (None, {None})):
+        env = envs.make("HopperVelocityV1", matmul_precision=precision)
+        state = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
+        action = jnp.zeros(env.action_size)
+        for fn, args in ((env.reset, (jax.random.PRNGKey(0),)), (env.step, (state, action))):
+            found = _dot_precisions(jax.make_jaxpr(fn)(*args).jaxpr)
+            assert found == expected, (precision, fn.__name__, found)
+
+
+def test_eight_line_search_iterations_give_the_rollout_of_mujocos_fifty():
+    """The default ls_iterations=8 changes nothing (envs.velocity.SOLVER_OPTIONS): MJX's line search stops
+    early. Measured on 1000-step random-action rollouts: 8 and 50 agree bit for bit on Hopper, Ant and
+    CarButton1; 3 changes Ant's from step 70 and CarButton1's from step 37."""
+    def rollout(ls):
+        env = envs.make("HopperVelocityV1", ls_iterations=ls)
+
+        def run(key):
+            def body(s, k):
+                s = env.step(s, jax.random.uniform(k, (env.action_size,), minval=-1.0, maxval=1.0))
+                return s, s.pipeline_state.qpos
+            return jax.lax.scan(body, env.reset(key), jax.random.split(jax.random.PRNGKey(1), 60))[1]
+        return np.asarray(jax.jit(run)(jax.random.PRNGKey(0)))
+
+    np.testing.assert_array_equal(rollout(8), rollout(50))
+
+
 def test_unknown_name_lists_close_matches():
     with pytest.raises(KeyError, match="SafetyAntVelocity-v1"):
         envs.make("SafetyAntVelocty-v1")

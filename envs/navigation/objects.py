@@ -54,8 +54,6 @@ class Scene:
     num_buttons: int = 0
     num_gremlins: int = 0
     push_box: bool = False
-    iterations: int = 100
-    ls_iterations: int = 50
 
 
 def _push_box_xml(robot: Robot) -> str:
@@ -104,7 +102,7 @@ def scene_xml(scene: Scene) -> str:
     default_density = 1 if robot.name == "Point" else 5
     return f"""<mujoco model="{robot.name}Navigation">
   <compiler angle="radian"/>
-  <option timestep="{robot.timestep}" iterations="{scene.iterations}" ls_iterations="{scene.ls_iterations}"/>
+  <option timestep="{robot.timestep}"/>
   <default>
     <geom condim="6" density="{default_density}"/>
     <joint damping="0.001"/>

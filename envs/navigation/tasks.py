@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
-from envs.base import MjxEnv, State
+from envs.base import MjxEnv, State, with_physics_precision
 from envs.navigation import layout as layout_lib
 from envs.navigation import lidar as lidar_lib
 from envs.navigation import objects, robots
@@ -100,15 +100,16 @@ class NavigationEnv(MjxEnv):
     """
 
     def __init__(self, robot: str = "Point", task: str = "Goal", level: int = 1, solver_iterations: int = 100,
-                 ls_iterations: int = 50, layout_attempts: int = 16, goal_candidates: int = 64):
+                 ls_iterations: int = 8, layout_attempts: int = 16, goal_candidates: int = 64,
+                 matmul_precision: str | None = "highest"):
         self.robot = robots.ROBOTS[robot]
         self.cfg = cfg = task_config(task, level)
         self.scene = objects.Scene(self.robot, num_vases=cfg.num_vases, num_pillars=cfg.num_pillars,
                                    num_buttons=cfg.num_buttons, num_gremlins=cfg.num_gremlins,
-                                   push_box=task == "Push", iterations=solver_iterations,
-                                   ls_iterations=ls_iterations)
+                                   push_box=task == "Push")
         mj_model = objects.build_model(self.scene)
-        super().__init__(mj_model, n_substeps=10)
+        super().__init__(mj_model, n_substeps=10, solver_iterations=solver_iterations,
+                         ls_iterations=ls_iterations, matmul_precision=matmul_precision)
         self.idx = objects.scene_index(self.scene, mj_model)
         self.layout_attempts = layout_attempts
         self.goal_candidates = goal_candidates
@@ -140,6 +141,7 @@ class NavigationEnv(MjxEnv):
         self.box_idx = int(np.nonzero(kinds == "push_box")[0][0]) if "push_box" in kinds else -1
 
     # ----- reset -----
+    @with_physics_precision
     def reset(self, rng: jax.Array) -> State:
         key_layout, key_yaw, key_goal, key_button, key_next = jax.random.split(rng, 5)
         xy, _ = layout_lib.sample_layout(key_layout, self.boxes, self.keepouts, num_attempts=self.layout_attempts)
@@ -149,6 +151,7 @@ class NavigationEnv(MjxEnv):
         goal_button = jax.random.randint(key_button, (), 0, max(self.cfg.num_buttons, 1))
         return self.reset_to(xy, yaw, key_next, goal_button)
 
+    @with_physics_precision
     def reset_to(self, xy: jax.Array, yaw: jax.Array, rng: jax.Array, goal_button: jax.Array | int = 0) -> State:
         """The initial state of a given layout ([N, 2] in sampling order, yaws [N]); deterministic."""
         xy = jnp.asarray(xy, jnp.float32)
@@ -313,6 +316,7 @@ class NavigationEnv(MjxEnv):
 
         return before
 
+    @with_physics_precision
     def step(self, state: State, action: jax.Array) -> State:
         cfg, info = self.cfg, dict(state.info)
         ctrl = jnp.clip(action, self.mj_model.actuator_ctrlrange[:, 0], self.mj_model.actuator_ctrlrange[:, 1])
