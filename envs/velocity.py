@@ -261,9 +261,8 @@ class VelocityEnv(MjxEnv):
         )
 
 
-# Solver settings (envs.base.MjxEnv): MuJoCo's 100 Newton iterations, 8 line-search iterations (MuJoCo's 50 give
-# bit-identical rollouts here, the line search stopping after at most 3-4; 8 is 5x less work under vmap on a GPU),
-# full-float32 matmuls.
+# Solver settings (envs.base.MjxEnv): MuJoCo's 100 Newton iterations, 8 line-search iterations (MuJoCo's 50;
+# 8 is 6x less line-search work under vmap, and it rarely needs more: see README "Tasks"), full-float32 matmuls.
 SOLVER_OPTIONS = {"solver_iterations": 100, "ls_iterations": 8, "matmul_precision": "highest"}
 
 
