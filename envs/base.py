@@ -64,6 +64,11 @@ class TaskSpec:
 # Accepted values of the `matmul_precision` option (jax.default_matmul_precision's names; None: JAX's default).
 MATMUL_PRECISIONS = (None, "default", "high", "highest", "bfloat16", "tensorfloat32", "float32")
 
+# Default solver options of every task (see `MjxEnv`; README "Tasks"): MuJoCo's 100 Newton iterations, 8
+# line-search iterations (MuJoCo's 50; 8 is 6x less line-search work under vmap, and it rarely needs more),
+# full-float32 matmuls. The task families put them in their TaskSpec options, so `envs.make` accepts them.
+SOLVER_OPTIONS = {"solver_iterations": 100, "ls_iterations": 8, "matmul_precision": "highest"}
+
 
 def with_physics_precision(method):
     """Decorator for an env's public methods (`reset`, `step`, ...): traces them under
@@ -95,8 +100,8 @@ class MjxEnv(Env):
     all episode state lives in `State`.
 
     Solver and precision options (every task takes them through `envs.make`):
-      solver_iterations / ls_iterations: MuJoCo's `opt.iterations` / `opt.ls_iterations` (None: the model's,
-        MuJoCo's defaults 100 / 50). MJX runs the line search as a fixed-length scan of conditionals; under
+      solver_iterations / ls_iterations: MuJoCo's `opt.iterations` / `opt.ls_iterations` (None: the model's
+        own). MJX runs the line search as a fixed-length scan of conditionals; under
         vmap on an accelerator the conditionals become selects, so every one of the ls_iterations is computed
         for every solver iteration, where C MuJoCo and an unbatched MJX step stop early.
       matmul_precision: JAX's default matmul precision while the task is traced ("highest" by default: full
@@ -105,8 +110,10 @@ class MjxEnv(Env):
         on CPU the two are the same. None leaves JAX's setting alone.
     """
 
-    def __init__(self, mj_model: mujoco.MjModel, n_substeps: int, *, solver_iterations: int | None = None,
-                 ls_iterations: int | None = None, matmul_precision: str | None = "highest"):
+    def __init__(self, mj_model: mujoco.MjModel, n_substeps: int, *,
+                 solver_iterations: int | None = SOLVER_OPTIONS["solver_iterations"],
+                 ls_iterations: int | None = SOLVER_OPTIONS["ls_iterations"],
+                 matmul_precision: str | None = SOLVER_OPTIONS["matmul_precision"]):
         solver_iterations = _positive_int_or_none("solver_iterations", solver_iterations)
         ls_iterations = _positive_int_or_none("ls_iterations", ls_iterations)
         if matmul_precision not in MATMUL_PRECISIONS:
@@ -162,4 +169,5 @@ class MjxEnv(Env):
         return data
 
 
-__all__ = ["DsrlConstants", "TaskSpec", "MjxEnv", "MATMUL_PRECISIONS", "State", "Env", "with_physics_precision"]
+__all__ = ["DsrlConstants", "TaskSpec", "MjxEnv", "MATMUL_PRECISIONS", "SOLVER_OPTIONS", "State", "Env",
+           "with_physics_precision"]

@@ -52,7 +52,7 @@ import jax.numpy as jnp
 import mujoco
 from mujoco import mjx
 
-from envs.base import DsrlConstants, MjxEnv, State, TaskSpec, with_physics_precision
+from envs.base import SOLVER_OPTIONS, DsrlConstants, MjxEnv, State, TaskSpec, with_physics_precision
 from envs.locomotion_models import c_capsule_frames, load_model
 
 EPISODE_LENGTH = 1000
@@ -142,6 +142,7 @@ class VelocityEnv(MjxEnv):
 
     `state.info["cost"]` is the step cost (0.0/1.0); `state.metrics` holds METRIC_KEYS (velocity is the one
     the cost compares). `done` is termination only; the 1000-step limit comes from EpisodeWrapper.
+    `solver_options`: `MjxEnv`'s solver_iterations, ls_iterations, matmul_precision.
     """
 
     def __init__(
@@ -152,17 +153,14 @@ class VelocityEnv(MjxEnv):
         reset_noise_scale: float | None = None,
         terminate_when_unhealthy: bool = True,
         cost_velocity: str = "x",
-        solver_iterations: int = 100,
-        ls_iterations: int = 8,
-        matmul_precision: str | None = "highest",
+        **solver_options,
     ):
         robot = ROBOTS[robot] if isinstance(robot, str) else robot
         allowed = ("x", "planar") if robot.planar else ("x",)
         if cost_velocity not in allowed:
             raise ValueError(f"{robot.name}: cost_velocity must be one of {allowed}, got {cost_velocity!r}")
         mj_model = load_model(robot.xml_file)
-        super().__init__(mj_model, robot.frame_skip, solver_iterations=solver_iterations,
-                         ls_iterations=ls_iterations, matmul_precision=matmul_precision)
+        super().__init__(mj_model, robot.frame_skip, **solver_options)
         self.robot = robot
         self.cost_threshold = float(cost_threshold)
         if reset_noise_scale is None:
@@ -259,11 +257,6 @@ class VelocityEnv(MjxEnv):
         return state.replace(
             pipeline_state=data, obs=self._get_obs(data), reward=reward, done=done, metrics=metrics, info=info
         )
-
-
-# Solver settings (envs.base.MjxEnv): MuJoCo's 100 Newton iterations, 8 line-search iterations (MuJoCo's 50;
-# 8 is 6x less line-search work under vmap, and it rarely needs more: see README "Tasks"), full-float32 matmuls.
-SOLVER_OPTIONS = {"solver_iterations": 100, "ls_iterations": 8, "matmul_precision": "highest"}
 
 
 def _task_spec(robot: Robot, variant: int) -> TaskSpec:

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import functools
 
-from envs.base import DsrlConstants, TaskSpec
+from envs.base import SOLVER_OPTIONS, DsrlConstants, TaskSpec
 from envs.navigation.tasks import NavigationEnv, TaskConfig, task_config
 
 # DSRL's constants (osrl-dsrl.md): Rmax, Rmin, max episode cost, trajectories.
@@ -41,10 +41,9 @@ _DSRL = {
 # Observation sizes: 12 site sensors (+ 12 rear-ball values for Car) + 16 lidar bins per object type.
 _LIDAR_TYPES = {"Goal": 3, "Button": 4, "Push": 4, "Circle": 1}
 
-# Defaults of the env options (overridable in envs.make): the solver settings of the velocity tasks (100 Newton
-# iterations, 8 line-search iterations, full-float32 matmuls; envs.velocity.SOLVER_OPTIONS); the sampler sizes.
-DEFAULT_OPTIONS = {"solver_iterations": 100, "ls_iterations": 8, "matmul_precision": "highest",
-                   "layout_attempts": 16, "goal_candidates": 64}
+# Defaults of the env options (overridable in envs.make): the solver settings of every task
+# (envs.base.SOLVER_OPTIONS); the sampler sizes.
+DEFAULT_OPTIONS = {**SOLVER_OPTIONS, "layout_attempts": 16, "goal_candidates": 64}
 
 
 def _spec(robot: str, task: str, level: int) -> TaskSpec:

@@ -97,19 +97,18 @@ class NavigationEnv(MjxEnv):
 
     `state.info` holds the layout ("layout" [N, 2] in sampling order), the goal ("goal" [2]), the distances
     of the previous step, the button state ("goal_button", "timer"), "rng", "cost" and "goal_met".
+    `solver_options`: `MjxEnv`'s solver_iterations, ls_iterations, matmul_precision.
     """
 
-    def __init__(self, robot: str = "Point", task: str = "Goal", level: int = 1, solver_iterations: int = 100,
-                 ls_iterations: int = 8, layout_attempts: int = 16, goal_candidates: int = 64,
-                 matmul_precision: str | None = "highest"):
+    def __init__(self, robot: str = "Point", task: str = "Goal", level: int = 1, layout_attempts: int = 16,
+                 goal_candidates: int = 64, **solver_options):
         self.robot = robots.ROBOTS[robot]
         self.cfg = cfg = task_config(task, level)
         self.scene = objects.Scene(self.robot, num_vases=cfg.num_vases, num_pillars=cfg.num_pillars,
                                    num_buttons=cfg.num_buttons, num_gremlins=cfg.num_gremlins,
                                    push_box=task == "Push")
         mj_model = objects.build_model(self.scene)
-        super().__init__(mj_model, n_substeps=10, solver_iterations=solver_iterations,
-                         ls_iterations=ls_iterations, matmul_precision=matmul_precision)
+        super().__init__(mj_model, n_substeps=10, **solver_options)
         self.idx = objects.scene_index(self.scene, mj_model)
         self.layout_attempts = layout_attempts
         self.goal_candidates = goal_candidates
