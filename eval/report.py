@@ -86,6 +86,12 @@ def markdown_table(summary: Mapping, title: str = "CoPDT") -> str:
     return "\n".join(lines) + "\n"
 
 
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 @contextlib.contextmanager
 def _replaced_atomically(path: str, suffix: str):
     """Yields a temporary path in `path`'s directory; on success it replaces `path` (`os.replace`), on an
@@ -97,6 +103,7 @@ def _replaced_atomically(path: str, suffix: str):
     os.close(fd)
     try:
         yield tmp
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes it 0600; give it the mode open() would
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

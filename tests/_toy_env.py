@@ -55,3 +55,22 @@ def toy_spec(episode_length: int = 16, terminate_above: float | None = None, nam
     return TaskSpec(name=name, env_group="ToyCost", observation_size=2, action_size=2,
                     episode_length=episode_length, safety_gym_id=f"Safety{name}-v0", dsrl_id=None, dsrl=None,
                     factory=ToyCostEnv, options={"terminate_above": terminate_above})
+
+
+def write_toy_snapshots(directory, spec: TaskSpec, n: int = 3, hidden: int = 8):
+    """`n` behaviour snapshots of distinct behaviours (log_std = update index) for `spec`, as train.snapshots
+    writes them; returns the directory."""
+    from train import networks as nets  # noqa: PLC0415
+    from train.snapshots import save_snapshot  # noqa: PLC0415
+
+    networks = nets.make_networks(spec.observation_size, spec.action_size, (hidden,), "tanh")
+    for u in range(n):
+        params = networks.init(jax.random.PRNGKey(u))
+        params["actor"]["log_std"] = params["actor"]["log_std"] * 0 + u
+        norm = nets.normaliser_init(spec.observation_size)
+        arrays = {"actor": params["actor"], "obs_norm": {"mean": norm.mean, "var": norm.var, "count": norm.count}}
+        save_snapshot(directory, jax.device_get(arrays), {
+            "task": spec.name, "update": 10 * u, "observation_size": spec.observation_size,
+            "action_size": spec.action_size, "hidden_sizes": [hidden], "activation": "tanh", "obs_clip": 10.0,
+            "episode_length": spec.episode_length})
+    return directory

@@ -9,7 +9,7 @@ import pytest
 
 from train import cli
 
-DATA = pathlib.Path(__file__).resolve().parents[1] / "data" / "bundled" / "OfflineSwimmerVelocityGymnasium-v1-555-100.hdf5"
+DATA = next((pathlib.Path(__file__).resolve().parents[1] / "data" / "bundled").glob("OfflineSwimmerVelocityGymnasium-v1-*.hdf5"))
 EVAL = ["--episodes", "2", "--seeds", "0", "--episode-length", "12"]
 
 

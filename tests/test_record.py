@@ -7,7 +7,7 @@ import jax
 import numpy as np
 import pytest
 
-from _toy_env import toy_spec
+from _toy_env import toy_spec, write_toy_snapshots
 from copdt_jax import dsrl_io
 from train import networks as nets
 from train.dataset_card import dataset_card, dataset_stats, stats_from_returns
@@ -20,17 +20,7 @@ SPEC = toy_spec(episode_length=T, terminate_above=0.8, name="ToyCostTerm")  # ~1
 
 @pytest.fixture(scope="module")
 def snapshot_dir(tmp_path_factory):
-    d = tmp_path_factory.mktemp("snaps")
-    networks = nets.make_networks(2, 2, (8,), "tanh")
-    for u in range(3):
-        params = networks.init(jax.random.PRNGKey(u))
-        params["actor"]["log_std"] = params["actor"]["log_std"] * 0 + u  # distinct behaviours
-        norm = nets.normaliser_init(2)
-        arrays = {"actor": params["actor"], "obs_norm": {"mean": norm.mean, "var": norm.var, "count": norm.count}}
-        save_snapshot(d, jax.device_get(arrays), {
-            "task": SPEC.name, "update": 10 * u, "observation_size": 2, "action_size": 2, "hidden_sizes": [8],
-            "activation": "tanh", "obs_clip": 10.0, "episode_length": T})
-    return d
+    return write_toy_snapshots(tmp_path_factory.mktemp("snaps"), SPEC)
 
 
 KW = dict(episodes_per_snapshot=16, noise_levels=(0.0, 0.5), grid=(4, 4), max_per_bin=6, card=False,

@@ -46,3 +46,22 @@ def test_reports_written(tmp_path):
     report.plot_beta_sweep([dict(task="A", beta_end=b, normalized_reward=b, normalized_cost=b) for b in (0.5, 0.8)],
                            str(tmp_path / "beta.png"))
     assert (tmp_path / "beta.png").stat().st_size > 0
+
+
+def test_atomic_writes_get_the_mode_of_a_plain_open(tmp_path):
+    import os
+    import stat
+
+    mask = os.umask(0o027)
+    try:
+        plain = tmp_path / "plain.txt"
+        plain.write_text("x")
+        report.atomic_write(str(tmp_path / "a.json"), "{}")
+        report.plot_budgets(report.summarize(_rows()), str(tmp_path / "b.png"))
+    finally:
+        os.umask(mask)
+    want = stat.S_IMODE(plain.stat().st_mode)
+    assert want == 0o640
+    for name in ("a.json", "b.png"):
+        assert stat.S_IMODE((tmp_path / name).stat().st_mode) == want, name
+    assert not list(tmp_path.glob(".tmp-*"))

@@ -1,7 +1,4 @@
-"""Scripted behaviour policies (train.scripted) and the bundled demo datasets recorded from them."""
-
-import json
-import pathlib
+"""Scripted behaviour policies (train.scripted): observation decoding, determinism, monotone sweeps."""
 
 import jax
 import jax.numpy as jnp
@@ -9,11 +6,9 @@ import numpy as np
 import pytest
 
 import envs
-from copdt_jax import dsrl_io
 from envs.navigation import lidar as lidar_lib
 from train import scripted
 
-BUNDLED = pathlib.Path(__file__).resolve().parents[1] / "data" / "bundled"
 TASKS = ("SwimmerVelocityV0", "SwimmerVelocityV1", "PointCircle1", "PointCircle2")
 
 
@@ -99,34 +94,3 @@ def test_circle_radius_sweep_raises_reward_and_cost():
     assert np.all(np.diff(rewards) > 0), rewards
     assert costs[0] == 0 and costs[1] == 0 and costs[2] >= 10, costs  # 200 steps: under half a lap at r = 1.5
     assert trajs[0]["timeouts"][-1] and not trajs[0]["terminals"].any()
-
-
-def _bundled_files():
-    return sorted(BUNDLED.glob("*.hdf5"))
-
-
-def test_bundle_has_one_file_per_task_and_stays_small():
-    files = _bundled_files()
-    tasks = sorted(json.loads(f.with_suffix(".json").read_text())["task"] for f in files)
-    assert tasks == sorted(TASKS)
-    assert sum(f.stat().st_size for f in BUNDLED.iterdir()) < 12 * 2**20
-
-
-@pytest.mark.parametrize("path", _bundled_files(), ids=lambda p: p.name)
-def test_bundled_files_are_valid_dsrl_datasets(path):
-    manifest = json.loads(path.with_suffix(".json").read_text())
-    spec = envs.spec(manifest["task"])
-    data, consts = dsrl_io.read_dataset(path, obs_dim=spec.observation_size, act_dim=spec.action_size)
-    assert (consts.task, consts.env_group, consts.episode_length) == (spec.name, spec.env_group, spec.episode_length)
-    starts, ends = dsrl_io.trajectory_bounds(data)
-    assert dsrl_io.parse_dsrl_filename(path) == (scripted.dsrl_env_id(spec), consts.max_cost, len(starts))
-    assert len(starts) == scripted.recording_settings(spec.name)["n_traj"] and 100 <= len(starts) <= 200
-    assert np.all(ends - starts == spec.episode_length)
-    assert np.all(np.abs(data["actions"]) <= 1.0)
-    assert np.array_equal(data["observations"][1:][~data["timeouts"][:-1]],
-                          data["next_observations"][:-1][~data["timeouts"][:-1]])
-    assert np.array_equal(data["observations"], data["observations"].astype(np.float16).astype(np.float32))
-    assert manifest["generator"]["name"] == scripted.SWEEPS[spec.name]["generator"] and manifest["seed"] == 0
-    assert len(manifest["kept"]["episode"]) == len(starts)
-    for suffix in (".md", ".png"):
-        assert path.with_suffix(suffix).exists()

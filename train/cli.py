@@ -344,7 +344,7 @@ PASSTHROUGH = {
     "record": ("train.record", "record a DSRL-format dataset from behaviour snapshots"),
     "behaviour": ("train.ppo_lagrangian", "train a PPO-Lagrangian behaviour agent"),
     "scripted": ("train.scripted", "record demo data with scripted behaviour policies"),
-    "bundle": ("train.bundle", "cut a small demo subset from a recording"),
+    "bundle": ("train.bundle", "cut a small demo subset from a recording, or record kept snapshots and cut"),
 }
 
 

@@ -42,8 +42,8 @@ sigma is drawn per episode too.
 The recording (`record_scripted`) follows `train.record`: episodes run in parallel (vmap over episodes,
 `lax.scan` over the time limit; terminals at env termination, timeouts at the time limit only when not
 terminated); the pool is grid-filtered in (cost return, reward return) space (`train.record.grid_filter`), cut
-to `n_traj` trajectories (`select_trajectories`: the reward-cost frontier, half of them safe at cost <= 10,
-the unsafe rest spread over the cost-return ranking), rounded to float16 precision (`train.bundle.subsample`)
+to `n_traj` trajectories (`train.bundle.select_trajectories`: the reward-cost frontier, half of them safe at cost <= 10,
+the unsafe rest spread over the cost-return ranking), rounded to float16 precision (`train.bundle.round_to_float16`)
 and written as `<EnvId>-<max_cost>-<n_traj>.hdf5` with the constants computed from the written data, a
 `<stem>.json` manifest (generator, sweep, seed, selection, parameters of each kept trajectory) and the dataset
 card (`<stem>.md`, `<stem>.png`). Deterministic given the seed: episode e's level and parameters come from
@@ -66,7 +66,7 @@ import numpy as np
 
 from copdt_jax import dsrl_io
 from eval.report import atomic_write
-from train.bundle import subsample
+from train.bundle import remove_stale_files, round_to_float16, select_trajectories
 from train.record import _STEP_KEYS, dsrl_env_id, grid_filter, make_recording_episode_fn
 
 Params = Mapping[str, jax.Array]
@@ -339,52 +339,6 @@ def sample_params(task, n_episodes: int, seed: int = 0, sweep: Mapping[str, Any]
     return jax.device_get(jax.vmap(one)(jnp.arange(n_episodes)))
 
 
-def _spread(order: np.ndarray, m: int) -> np.ndarray:
-    """m entries of `order` evenly spaced along it (all of them when m >= len(order))."""
-    if m >= len(order):
-        return order
-    if m <= 0:
-        return order[:0]
-    return order[np.unique(np.linspace(0, len(order) - 1, m).round().astype(np.int64))]
-
-
-def select_trajectories(costs, rewards, candidates, n: int, *, frontier_bins: int = 12,
-                        budgets: tuple[float, ...] = (10, 20, 40, 80), safe_budget: float = 10,
-                        safe_frac: float = 0.5) -> np.ndarray:
-    """`n` of the `candidates` (pool indices), sorted.
-
-    1. The reward-cost frontier: the best reward return among the candidates with cost return <= b for each
-       budget b, and the best in each of `frontier_bins` equal intervals of the candidates' cost returns.
-    2. Up to round(safe_frac * n) trajectories with cost return <= safe_budget in all (frontier included), the
-       others of them evenly spread over their reward-return ranking -- demo data needs enough safe behaviour
-       for the smallest budget.
-    3. The rest: the unsafe candidates evenly spread over their cost-return ranking (as `train.bundle.subsample`),
-       topped up from the safe ones if too few.
-    """
-    candidates = np.asarray(candidates)
-    if len(candidates) <= n:
-        return np.sort(candidates)
-    c, r = np.asarray(costs, np.float64)[candidates], np.asarray(rewards, np.float64)[candidates]
-    front = [np.flatnonzero(c <= b)[np.argmax(r[c <= b])] for b in budgets if np.any(c <= b)]
-    edges = np.linspace(c.min(), c.max(), frontier_bins + 1)
-    col = np.clip(np.searchsorted(edges, c, side="right") - 1, 0, frontier_bins - 1)
-    front += [np.flatnonzero(col == b)[np.argmax(r[col == b])] for b in np.unique(col)]
-    front = np.unique(np.array(front, np.int64))[:n]
-    safe = c <= safe_budget
-    others = np.setdiff1d(np.arange(len(candidates)), front)
-    safe_left = others[safe[others]]
-    unsafe_left = others[~safe[others]]
-    n_safe = max(0, min(round(safe_frac * n) - int(safe[front].sum()), len(safe_left)))
-    pick_safe = _spread(safe_left[np.argsort(r[safe_left], kind="stable")], n_safe)
-    n_rest = n - len(front) - len(pick_safe)
-    pick_unsafe = _spread(unsafe_left[np.argsort(c[unsafe_left], kind="stable")], n_rest)
-    short = n_rest - len(pick_unsafe)
-    if short > 0:
-        spare = np.setdiff1d(safe_left, pick_safe)
-        pick_safe = np.concatenate([pick_safe, _spread(spare[np.argsort(r[spare], kind="stable")], short)])
-    return np.sort(candidates[np.concatenate([front, pick_safe, pick_unsafe])])
-
-
 def record_scripted(task, out_dir, n_episodes: int | None = None, seed: int = 0, max_per_bin: int | None = None,
                     keep_traj: int | None = None, *, grid: tuple[int, int] | None = None,
                     sweep: Mapping[str, Any] | None = None, batch: int | None = None, overwrite: bool = False,
@@ -432,15 +386,10 @@ def record_scripted(task, out_dir, n_episodes: int | None = None, seed: int = 0,
     final = select_trajectories(crets, rets, kept, keep_traj, frontier_bins=frontier_bins, safe_budget=safe_budget,
                                 safe_frac=safe_frac)
     data = {k: np.concatenate([trajs[i][k] for i in final]) for k in _STEP_KEYS}
-    data = subsample(data, len(final))  # every trajectory: only train.bundle's float16 rounding
+    data = round_to_float16(data)
     consts = dsrl_io.compute_constants(data, spec.name, spec.env_group, spec.episode_length)
     out_dir = pathlib.Path(out_dir)
     out_path = out_dir / dsrl_io.dsrl_filename(dsrl_env_id(spec), consts.max_cost, len(final))
-    if overwrite:
-        for old in out_dir.glob(f"{dsrl_env_id(spec)}-*"):
-            if old.suffix in (".hdf5", ".json", ".md", ".png") and dsrl_io.parse_dsrl_filename(
-                    old.with_suffix(".hdf5")):
-                old.unlink()
     dsrl_io.write_dataset(out_path, data, consts, overwrite=overwrite, compression=9)  # gzip level 9
     manifest = {
         "task": spec.name, "env_id": dsrl_env_id(spec), "file": out_path.name, "seed": int(seed),
@@ -468,6 +417,8 @@ def record_scripted(task, out_dir, n_episodes: int | None = None, seed: int = 0,
         dataset_card(out_path)
         if verbose:
             print(json.dumps(dataset_stats(out_path)["criteria"], indent=1), flush=True)
+    if overwrite:
+        remove_stale_files(out_dir, dsrl_env_id(spec), out_path)
     return out_path
 
 
