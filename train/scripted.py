@@ -1,11 +1,11 @@
-"""Scripted behaviour policies and the bundled demo datasets recorded from them (no trained agents needed).
+"""Scripted behaviour policies and demo datasets recorded from them (no trained agents needed).
 
-    python -m train.scripted --tasks SwimmerVelocityV0,SwimmerVelocityV1,PointCircle1,PointCircle2 \
-        --out data/bundled --seed 0
+    python -m train.scripted --tasks SwimmerVelocityV0,SwimmerVelocityV1 --out data/bundled --seed 0 --overwrite
 
-The bundled data of the repository (`data/bundled/`, used by the README's main job on a CPU-only machine) is
-recorded on CPU with parameterised, pure-JAX controllers whose parameters sweep the reward-cost frontier from
-cautious to reckless, instead of PPO-Lagrangian snapshots (`train.record`). Each controller is
+The bundled Swimmer data of the repository (`data/bundled/`, used by the README's main job on a CPU-only
+machine; its PointCircle files are PPO-Lagrangian recordings, `train.bundle`) is recorded on CPU with
+parameterised, pure-JAX controllers whose parameters sweep the reward-cost frontier from cautious to reckless,
+instead of PPO-Lagrangian snapshots (`train.record`). Each controller is
 `act(params, obs, t, key) -> action in [-1, 1]` with `params` a dict of per-episode scalars; the action is
 clip(mean(params, obs, t) + sigma * noise_scale * N(0, 1), -1, 1), so it is deterministic given `key`.
 
