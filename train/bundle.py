@@ -18,7 +18,6 @@ A bundle is demo data for the README's main job, not a benchmark dataset.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import pathlib
 import tempfile
@@ -27,6 +26,9 @@ from typing import Sequence
 import numpy as np
 
 from copdt_jax import dsrl_io
+from eval.report import atomic_write
+from train.dataset_card import dataset_card
+from train.record import file_sha256, parse_floats, record
 
 FLOAT16_KEYS = ("observations", "next_observations", "actions", "rewards")
 CARD_SUFFIXES = (".hdf5", ".json", ".md", ".png")
@@ -100,10 +102,6 @@ def remove_stale_files(out_dir: pathlib.Path, env_id: str, keep: pathlib.Path) -
             old.unlink()
 
 
-def _sha256(path: pathlib.Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
 def bundle(src: str | pathlib.Path, out_dir: str | pathlib.Path, n_traj: int = 150, *, overwrite: bool = False,
            frontier_bins: int = 12, safe_budget: float = 10, safe_frac: float = 0.5, card: bool = True,
            recorded_with: dict | None = None) -> pathlib.Path:
@@ -136,7 +134,7 @@ def bundle(src: str | pathlib.Path, out_dir: str | pathlib.Path, n_traj: int = 1
     manifest = {
         "task": const.task, "env_id": env_id, "file": path.name,
         "generator": {"name": "ppo_lagrangian" if src_manifest and "snapshots" in src_manifest else "recording"},
-        "source": {"file": src.name, "sha256": _sha256(src), "trajectories": int(len(rets)),
+        "source": {"file": src.name, "sha256": file_sha256(src), "trajectories": int(len(rets)),
                    "recorded_with": recorded_with, "manifest": src_manifest},
         "selection": {"n_traj": int(n_traj), "frontier_bins": int(frontier_bins), "safe_budget": safe_budget,
                       "safe_frac": safe_frac},
@@ -145,12 +143,8 @@ def bundle(src: str | pathlib.Path, out_dir: str | pathlib.Path, n_traj: int = 1
         "kept": {"source_trajectory": keep.tolist(),
                  **({"snapshot_noise_episode": [source_kept[i] for i in keep]} if source_kept else {})},
     }
-    from eval.report import atomic_write  # noqa: PLC0415
-
     atomic_write(str(path.with_suffix(".json")), json.dumps(manifest, indent=1) + "\n")
     if card:
-        from train.dataset_card import dataset_card  # noqa: PLC0415
-
         dataset_card(path)
     remove_stale_files(out_dir, env_id, path)
     return path
@@ -176,8 +170,6 @@ def bundle_from_snapshots(snapshot_dir: str | pathlib.Path, out_dir: str | pathl
     """Records the snapshots of one behaviour run (train.record.record with its default grid filter, into a
     temporary directory) and bundles the recording; deterministic given the snapshots and `seed`. `task`
     (a name or TaskSpec) defaults to the run's config.json. Returns the bundle's HDF5 path."""
-    from train.record import record  # noqa: PLC0415
-
     task = snapshot_task(snapshot_dir) if task is None else task
     recorded_with = {"snapshots": str(snapshot_dir), "seed": int(seed),
                      "episodes_per_snapshot": int(episodes_per_snapshot),
@@ -198,7 +190,7 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0, help="--from-snapshots: seed of the recording (default 0)")
     p.add_argument("--episodes-per-snapshot", type=int, default=20,
                    help="--from-snapshots: episodes per snapshot and noise level (default 20)")
-    p.add_argument("--noise-levels", default="0,0.2",
+    p.add_argument("--noise-levels", type=parse_floats, default=(0.0, 0.2),
                    help="--from-snapshots: comma-separated action-noise sigmas (default 0,0.2)")
     p.add_argument("--overwrite", action="store_true", help="replace the task's existing bundle in --out")
     a = p.parse_args(argv)
@@ -206,15 +198,11 @@ def main(argv=None) -> int:
         p.error("give recordings (FILES) or --from-snapshots DIR")
     if a.n_traj < 1:
         p.error(f"--n-traj must be >= 1, got {a.n_traj}")
-    try:
-        noise = tuple(float(x) for x in a.noise_levels.split(",") if x)
-    except ValueError:
-        p.error(f"--noise-levels expects comma-separated floats, got {a.noise_levels!r}")
     for f in a.files:
         print(bundle(f, a.out, a.n_traj, overwrite=a.overwrite))
     for d in a.from_snapshots:
         print(bundle_from_snapshots(d, a.out, a.n_traj, seed=a.seed, episodes_per_snapshot=a.episodes_per_snapshot,
-                                    noise_levels=noise, overwrite=a.overwrite))
+                                    noise_levels=a.noise_levels, overwrite=a.overwrite))
     return 0
 
 

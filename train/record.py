@@ -150,7 +150,7 @@ def _stack(trees):
     return jax.tree.map(lambda *xs: np.stack(xs), *trees)
 
 
-def _sha256(path: pathlib.Path) -> str:
+def file_sha256(path: pathlib.Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
@@ -245,7 +245,7 @@ def record(task, snapshot_dir, out_path, seed: int = 0, episodes_per_snapshot: i
         "grid": list(grid), "max_per_bin": int(max_per_bin), "cost_max": cost_max,
         "reward_range": list(reward_range), "episodes_rolled_out": len(trajs), "trajectories_kept": len(kept),
         "transitions": int(len(data["rewards"])), "constants": consts.to_attrs(),
-        "snapshots": [{"dir": str(p.parent), "file": p.name, "sha256": _sha256(p)} for p in paths],
+        "snapshots": [{"dir": str(p.parent), "file": p.name, "sha256": file_sha256(p)} for p in paths],
         "kept": [list(info[i]) for i in kept],
     }
     atomic_write(str(out_path.with_suffix(".json")), json.dumps(manifest, indent=1) + "\n")
@@ -258,7 +258,8 @@ def record(task, snapshot_dir, out_path, seed: int = 0, episodes_per_snapshot: i
     return out_path
 
 
-def _floats(s: str) -> tuple[float, ...]:
+def parse_floats(s: str) -> tuple[float, ...]:
+    """'0,0.2' -> (0.0, 0.2) (argparse type of the comma-separated float options)."""
     return tuple(float(x) for x in s.split(",") if x)
 
 
@@ -276,7 +277,7 @@ def main(argv=None) -> int:
     p.add_argument("--out", required=True, help="output directory (DSRL file name) or an explicit .hdf5 path")
     p.add_argument("--seed", type=int, default=0, help="seed of the rollouts and of the filter (default 0)")
     p.add_argument("--episodes-per-snapshot", type=int, default=10, help="episodes per snapshot and noise level")
-    p.add_argument("--noise-levels", type=_floats, default=(0.0, 0.2),
+    p.add_argument("--noise-levels", type=parse_floats, default=(0.0, 0.2),
                    help="comma-separated action-noise sigmas; 0 = deterministic policy (default 0,0.2)")
     p.add_argument("--grid", type=lambda s: tuple(int(x) for x in s.split(",")), default=(60, 50),
                    help="cost bins,reward bins of the grid filter (default 60,50)")
