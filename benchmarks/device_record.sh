@@ -1,33 +1,70 @@
 #!/usr/bin/env bash
 # Behaviour agents + datasets on the GPU box, several tasks at once on one card (device tool).
-#   OUT=/path TIME_LIMIT=480 bash benchmarks/device_record.sh HopperVelocityV1 HalfCheetahVelocityV1 ...
-# Each task: benchmarks/record_all.py (PPO-Lagrangian, gpu preset, snapshots every 20 updates, or the
-# overrides in PPO_ARGS, e.g. PPO_ARGS="--ppo num_updates=300 --ppo snapshot_every=10"; recording options
-# for both passes in REC_ARGS, e.g. REC_ARGS="--episodes-per-snapshot 10"), in its own process with a share
-# of the GPU memory; a task whose training hits TIME_LIMIT is recorded from the snapshots it has
-# (--skip-train). Back in $OUT: <task>.tar.gz (snapshots, metrics, card, manifest, no HDF5: datasets
-# regenerate from the snapshots with `python benchmarks/record_all.py --tasks T --skip-train`), and
-# <task>.log; timings in the logs.
+#   OUT=/path TIME_LIMIT=330 DEADLINE=560 bash benchmarks/device_record.sh \
+#       HopperVelocityV1 "CarButton1@num_envs=512+num_updates=40" ...
+# Each task: benchmarks/record_all.py (PPO-Lagrangian, gpu preset; PPO_ARGS overrides for every task, e.g.
+# PPO_ARGS="--ppo num_updates=300 --ppo snapshot_every=10", and `TASK@FIELD=VALUE+FIELD=VALUE` overrides for
+# one task, applied after PPO_ARGS; recording options for both passes in REC_ARGS, e.g.
+# REC_ARGS="--episodes-per-snapshot 10") runs in its own process. A training that hits TIME_LIMIT seconds
+# is recorded from the snapshots it has (--skip-train). At DEADLINE seconds after the start, whatever still
+# runs is stopped and everything is packed, so that the device call returns within its limit.
+# Back in $OUT (at most 8 files): records.tar.gz (or records.tar.gz.part-aa, -ab, ... of 15 MiB each;
+# `cat records.tar.gz.part-* | tar xz`) with every task's snapshots, metrics, dataset card, manifest and
+# stats (no HDF5: the datasets regenerate from the snapshots with
+# `python benchmarks/record_all.py --tasks T --skip-train`), and logs.tar.gz with one log per task.
 set -u
 OUT=${OUT:-.}
 TIME_LIMIT=${TIME_LIMIT:-480}
-N=$#
+DEADLINE=${DEADLINE:-570}
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
-for t in "$@"; do
+start=$(date +%s)
+mkdir -p logs
+pids=()
+for arg in "$@"; do
+  t=${arg%%@*}
+  task_args=()
+  if [[ $arg == *@* ]]; then
+    IFS='+' read -r -a items <<< "${arg#*@}"
+    for item in "${items[@]}"; do task_args+=(--ppo "$item"); done
+  fi
   (
-    start=$(date +%s)
+    t0=$(date +%s)
+    # shellcheck disable=SC2086  # PPO_ARGS / REC_ARGS are word lists
     timeout "$TIME_LIMIT" python benchmarks/record_all.py --tasks "$t" --out "data/gpu/$t" \
-      --runs runs/behaviour ${PPO_ARGS:---ppo snapshot_every=20} ${REC_ARGS:-}
+      --runs runs/behaviour ${PPO_ARGS:-} "${task_args[@]}" ${REC_ARGS:-}
     rc=$?  # 0: the quality bar passed, 1: it did not (the dataset is written either way), 124: cut off
-    echo "[$t] record_all exit status $rc"
+    echo "[$t] record_all exit status $rc after $(( $(date +%s) - t0 )) s"
     if [[ $rc == 124 ]]; then
+      # shellcheck disable=SC2086
       python benchmarks/record_all.py --tasks "$t" --out "data/gpu/$t" --runs runs/behaviour --skip-train \
         --overwrite ${REC_ARGS:-}
+      echo "[$t] recording from the kept snapshots: exit status $?"
     fi
-    echo "[$t] wall $(( $(date +%s) - start )) s"
-    tar czf "$OUT/$t.tar.gz" --exclude='*.hdf5' runs/behaviour/"$t" "data/gpu/$t"
-  ) > "$OUT/$t.log" 2>&1 &
+    echo "[$t] wall $(( $(date +%s) - t0 )) s"
+  ) > "logs/$t.log" 2>&1 &
+  pids+=($!)
 done
-wait
-nvidia-smi --query-gpu=name,memory.used --format=csv
-tail -n 25 "$OUT"/*.log
+while (( $(date +%s) - start < DEADLINE )); do
+  alive=0
+  for p in "${pids[@]}"; do kill -0 "$p" 2>/dev/null && alive=1; done
+  (( alive )) || break
+  sleep 5
+done
+for p in "${pids[@]}"; do
+  if kill -0 "$p" 2>/dev/null; then
+    echo "stopping job $p at the deadline ($DEADLINE s)"
+    pkill -TERM -P "$p"; kill -TERM "$p" 2>/dev/null
+  fi
+done
+sleep 2
+nvidia-smi --query-gpu=name,memory.used --format=csv 2>/dev/null
+tar czf "$OUT/logs.tar.gz" logs
+tar czf /tmp/records.tar.gz --exclude='*.hdf5' runs/behaviour data/gpu 2>/dev/null
+if (( $(stat -c %s /tmp/records.tar.gz) > 15 * 1024 * 1024 )); then
+  split -b 15M /tmp/records.tar.gz "$OUT/records.tar.gz.part-"
+else
+  cp /tmp/records.tar.gz "$OUT/records.tar.gz"
+fi
+ls -la "$OUT"
+echo "total wall $(( $(date +%s) - start )) s"
+grep -h "exit status\|wall\|Error\|error:" logs/*.log | tail -n 60

@@ -93,7 +93,7 @@ def _umask() -> int:
 
 
 @contextlib.contextmanager
-def _replaced_atomically(path: str, suffix: str):
+def replaced_atomically(path: str, suffix: str):
     """Yields a temporary path in `path`'s directory; on success it replaces `path` (`os.replace`), on an
     exception it is removed: a reader (or a crash) never sees a half-written file, and the old file stays
     whole until the new one is complete."""
@@ -111,8 +111,8 @@ def _replaced_atomically(path: str, suffix: str):
 
 
 def atomic_write(path: str, text: str) -> None:
-    """Writes `text` to `path` atomically (see `_replaced_atomically`)."""
-    with _replaced_atomically(path, os.path.basename(path)) as tmp, open(tmp, "w") as f:
+    """Writes `text` to `path` atomically (see `replaced_atomically`)."""
+    with replaced_atomically(path, os.path.basename(path)) as tmp, open(tmp, "w") as f:
         f.write(text)
 
 
@@ -182,6 +182,6 @@ def plot_beta_sweep(points: Sequence[Mapping], path: str) -> None:
 def save_figure(fig, path: str, dpi: int = 110) -> None:
     """Saves a matplotlib figure as PNG atomically (as `atomic_write`) and closes it."""
     import matplotlib.pyplot as plt
-    with _replaced_atomically(path, ".png") as tmp:
+    with replaced_atomically(path, ".png") as tmp:
         fig.savefig(tmp, dpi=dpi, format="png")
     plt.close(fig)

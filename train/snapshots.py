@@ -13,11 +13,12 @@ from __future__ import annotations
 import json
 import os
 import pathlib
-import tempfile
 from typing import Any, Mapping
 
 import jax
 import numpy as np
+
+from eval.report import atomic_write, replaced_atomically
 
 FORMAT = "copdt-behaviour-snapshot/1"
 _SEP = "/"
@@ -58,12 +59,13 @@ def save_snapshot(directory: str | os.PathLike, arrays: Any, meta: Mapping[str, 
     directory.mkdir(parents=True, exist_ok=True)
     stem = directory / snapshot_name(meta["update"])
     flat = flatten_tree(arrays)
-    fd, tmp = tempfile.mkstemp(dir=directory, suffix=".npz.tmp")
-    with os.fdopen(fd, "wb") as f:
-        np.savez(f, **flat)
-    os.replace(tmp, stem.with_suffix(".npz"))
     sidecar = {"format": FORMAT, **meta, "arrays": {k: [list(v.shape), str(v.dtype)] for k, v in flat.items()}}
-    stem.with_suffix(".json").write_text(json.dumps(sidecar, indent=1, sort_keys=True, default=_jsonable) + "\n")
+    # Sidecar first, npz last, each atomically: a run killed mid-write never leaves a listed snapshot
+    # (list_snapshots lists the npz files) without its sidecar, nor a half-written file.
+    atomic_write(str(stem.with_suffix(".json")), json.dumps(sidecar, indent=1, sort_keys=True, default=_jsonable) + "\n")
+    with replaced_atomically(str(stem.with_suffix(".npz")), ".npz") as tmp:
+        with open(tmp, "wb") as f:
+            np.savez(f, **flat)
     return stem.with_suffix(".npz")
 
 
