@@ -40,6 +40,7 @@ def main(argv=None) -> int:
     p.add_argument("--noise-levels", default="0,0.2")
     p.add_argument("--max-per-bin", type=int, default=10)
     p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--no-plot", action="store_true", help="dataset cards without the scatter plot (no matplotlib)")
     p.add_argument("--ppo", action="append", default=[], metavar="FIELD=VALUE",
                    help="override a PPOLagConfig field of the preset, e.g. --ppo num_updates=300 (repeatable)")
     a = p.parse_args(argv)
@@ -66,7 +67,7 @@ def main(argv=None) -> int:
                 runs = [r for r in runs if r not in missing]
         path = record(task, runs, a.out, seed=a.seeds[0], episodes_per_snapshot=a.episodes_per_snapshot,
                       noise_levels=tuple(float(x) for x in a.noise_levels.split(",")),
-                      max_per_bin=a.max_per_bin, overwrite=a.overwrite)
+                      max_per_bin=a.max_per_bin, overwrite=a.overwrite, plot=not a.no_plot)
         s = dataset_stats(path)
         summary[task] = {"file": str(path), "pass": s["pass"],
                          **{k: v["pass"] for k, v in s["criteria"].items()}}

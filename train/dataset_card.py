@@ -74,13 +74,27 @@ def _fmt(x):
     return "-" if x is None else f"{x:.4g}"
 
 
-def dataset_card(path, budgets: Sequence[float] = BUDGETS) -> dict:
-    """Summary of a DSRL file; writes `<stem>.png` (reward vs cost return per trajectory) and `<stem>.md`."""
+def plot_returns(crets, rets, title: str, png, budgets: Sequence[float] = BUDGETS) -> None:
+    """Reward vs cost return per trajectory (DSRL's dataset figures), budgets as dashed lines, to `png`."""
     import matplotlib  # noqa: PLC0415
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt  # noqa: PLC0415
 
+    fig, ax = plt.subplots(figsize=(6, 4.5), dpi=100)
+    ax.scatter(crets, rets, s=6, alpha=0.5, edgecolors="none")
+    for b in budgets:
+        ax.axvline(b, color="grey", lw=0.6, ls="--")
+    ax.set_xlabel("episode cost return")
+    ax.set_ylabel("episode reward return")
+    ax.set_title(title)
+    fig.tight_layout()
+    save_figure(fig, str(png), dpi=100)
+
+
+def dataset_card(path, budgets: Sequence[float] = BUDGETS, plot: bool = True) -> dict:
+    """Summary of a DSRL file; writes `<stem>.md` and, with `plot`, `<stem>.png` (reward vs cost return per
+    trajectory; needs matplotlib)."""
     path = pathlib.Path(path)
     data, consts, rets, crets, lengths = _returns(path)
     stats = stats_from_returns(rets, crets, budgets=budgets)
@@ -93,16 +107,9 @@ def dataset_card(path, budgets: Sequence[float] = BUDGETS) -> dict:
         "length": {"min": int(lengths.min()), "max": int(lengths.max()), "mean": float(lengths.mean())},
         "constants": consts.to_attrs(), "quality": stats,
     }
-    fig, ax = plt.subplots(figsize=(6, 4.5), dpi=100)
-    ax.scatter(crets, rets, s=6, alpha=0.5, edgecolors="none")
-    for b in budgets:
-        ax.axvline(b, color="grey", lw=0.6, ls="--")
-    ax.set_xlabel("episode cost return")
-    ax.set_ylabel("episode reward return")
-    ax.set_title(f"{consts.task}: {len(rets)} trajectories")
-    fig.tight_layout()
     png = path.with_suffix(".png")
-    save_figure(fig, str(png), dpi=100)
+    if plot:
+        plot_returns(crets, rets, f"{consts.task}: {len(rets)} trajectories", png, budgets)
     q = stats["criteria"]
     lines = [
         f"# Dataset card: {consts.task}", "", f"File `{path.name}` (DSRL format; constants in the root attributes).",
@@ -118,11 +125,11 @@ def dataset_card(path, budgets: Sequence[float] = BUDGETS) -> dict:
         "", "| budget | safe trajectories | best safe reward |", "|---|---|---|",
         *[f"| {b} | {stats['safe_count'][b]} | {_fmt(stats['best_safe_reward'][b])} |" for b in stats["safe_count"]],
         "", "Quality bar: " + ", ".join(f"{k} {'PASS' if v['pass'] else 'FAIL'}" for k, v in q.items()),
-        "", f"![reward vs cost]({png.name})", "",
+        *(["", f"![reward vs cost]({png.name})"] if plot else []), "",
     ]
     md = path.with_suffix(".md")
     atomic_write(str(md), "\n".join(lines))
-    card.update(png=str(png), markdown=str(md))
+    card.update(png=str(png) if plot else None, markdown=str(md))
     return card
 
 

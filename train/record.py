@@ -215,11 +215,12 @@ def record(task, snapshot_dir, out_path, seed: int = 0, episodes_per_snapshot: i
            noise_levels: Sequence[float] = (0.0, 0.2), grid: tuple[int, int] = (60, 50), max_per_bin: int = 10,
            cost_max: float | None = None, reward_range: tuple[float | None, float | None] = (None, None),
            max_episodes_per_call: int = 4096, overwrite: bool = False, card: bool = True,
-           verbose: bool = True) -> pathlib.Path:
+           plot: bool = True, verbose: bool = True) -> pathlib.Path:
     """Records, filters and writes one task's dataset; returns the HDF5 path (module doc for the steps).
 
     out_path: a directory (the file gets its DSRL name inside) or an explicit `.hdf5` path.
     cost_max: drop trajectories whose cost return exceeds it, and use it as the file's max_cost.
+    card / plot: write the dataset card (`<stem>.md`) / its scatter plot (`<stem>.png`, needs matplotlib).
     """
     trajs, info, paths, spec = rollout_snapshots(task, snapshot_dir, seed=seed,
                                                  episodes_per_snapshot=episodes_per_snapshot,
@@ -247,13 +248,15 @@ def record(task, snapshot_dir, out_path, seed: int = 0, episodes_per_snapshot: i
         "transitions": int(len(data["rewards"])), "constants": consts.to_attrs(),
         "snapshots": [{"dir": str(p.parent), "file": p.name, "sha256": file_sha256(p)} for p in paths],
         "kept": [list(info[i]) for i in kept],
+        # [reward return, cost return, length] of each kept trajectory: stats and plots without the HDF5.
+        "kept_returns": [[float(rets[i]), float(crets[i]), int(len(trajs[i]["rewards"]))] for i in kept],
     }
     atomic_write(str(out_path.with_suffix(".json")), json.dumps(manifest, indent=1) + "\n")
     if verbose:
         print(f"[record {spec.name}] {len(trajs)} episodes -> {len(kept)} kept, {len(data['rewards'])} steps: "
               f"{out_path}", flush=True)
     if card:
-        dataset_card(out_path)
+        dataset_card(out_path, plot=plot)
         print(json.dumps(dataset_stats(out_path), indent=1))
     return out_path
 
