@@ -45,6 +45,11 @@ def test_record_writes_a_valid_dsrl_file(recorded):
     manifest = json.loads(recorded.with_suffix(".json").read_text())
     assert manifest["episodes_rolled_out"] == 3 * 2 * 16 and manifest["trajectories_kept"] == len(rets)
     assert len(manifest["snapshots"]) == 3 and len(manifest["kept"]) == len(rets)
+    kept = np.array(manifest["kept_returns"])  # [reward return, cost return, length], in file order
+    starts, ends = dsrl_io.trajectory_bounds(data)
+    np.testing.assert_allclose(kept[:, 0], rets, rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(kept[:, 1], crets)
+    np.testing.assert_array_equal(kept[:, 2], ends - starts)
 
 
 def test_trajectories_split_at_terminals_and_timeouts(recorded):
@@ -164,7 +169,13 @@ def test_stats_and_card_on_a_hand_built_dataset(tmp_path):
     assert card["trajectories"] == 62 and card["timed_out"] == 62 and card["cost_return"]["max"] == 110
     assert (tmp_path / "OfflineHandGymnasium-v0-110-62.png").stat().st_size > 1000
     md = (tmp_path / "OfflineHandGymnasium-v0-110-62.md").read_text()
-    assert "| trajectories | 62" in md and "cost_coverage PASS" in md
+    assert "| trajectories | 62" in md and "cost_coverage PASS" in md and "![reward vs cost]" in md
+    # without the plot (no matplotlib on the machine): the same card, no PNG and no link to one
+    (tmp_path / "OfflineHandGymnasium-v0-110-62.png").unlink()
+    assert dataset_card(path, plot=False)["png"] is None
+    assert not (tmp_path / "OfflineHandGymnasium-v0-110-62.png").exists()
+    md_no_plot = (tmp_path / "OfflineHandGymnasium-v0-110-62.md").read_text()
+    assert md_no_plot == md.replace("\n\n![reward vs cost](OfflineHandGymnasium-v0-110-62.png)\n", "\n")
 
 
 def test_cli_help():
