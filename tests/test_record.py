@@ -198,3 +198,27 @@ def test_copdt_passes_options_first_arguments_to_the_recording_commands(tmp_path
                                  dsrl_io.compute_constants(data, "HandTask", "Hand", 120))
     assert cli.main(["--no-compile-cache", "stats", "--no-card", str(path)]) == 0
     assert json.loads(capsys.readouterr().out)["trajectories"] == 62
+
+
+def test_summary_from_the_manifest_alone_matches_the_file(recorded, tmp_path):
+    """benchmarks/summarize_records.py reads a recording's manifest (no HDF5) and gets the file's stats."""
+    import importlib.util
+    import pathlib
+    import shutil
+
+    script = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "summarize_records.py"
+    spec = importlib.util.spec_from_file_location("summarize_records", script)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    manifest = tmp_path / recorded.with_suffix(".json").name  # the manifest without its HDF5 beside it
+    shutil.copy(recorded.with_suffix(".json"), manifest)
+    row = mod.summarize(manifest, None, plots=True)
+    s = dataset_stats(recorded)
+    assert row["trajectories"] == s["trajectories"] and row["safe"] == s["safe_count"]
+    assert row["pass"] == s["pass"] and row["bar"] == {k: v["pass"] for k, v in s["criteria"].items()}
+    for b, v in s["best_safe_reward"].items():
+        assert (row["best_safe_reward"][b] is None) == (v is None)
+        if v is not None:
+            assert row["best_safe_reward"][b] == pytest.approx(v, rel=1e-5)
+    assert manifest.with_suffix(".png").stat().st_size > 1000
+    assert f"| {SPEC.name} | {s['trajectories']} (" in mod.markdown([row])
