@@ -2,12 +2,13 @@
 # Behaviour agents + datasets on the GPU box, several tasks at once on one card (device tool).
 #   OUT=/path TIME_LIMIT=330 DEADLINE=560 bash benchmarks/device_record.sh \
 #       HopperVelocityV1 "CarButton1@num_envs=512+num_updates=40" ...
-# Each task: benchmarks/record_all.py (PPO-Lagrangian, gpu preset; PPO_ARGS overrides for every task, e.g.
-# PPO_ARGS="--ppo num_updates=300 --ppo snapshot_every=10", and `TASK@FIELD=VALUE+FIELD=VALUE` overrides for
-# one task, applied after PPO_ARGS; recording options for both passes in REC_ARGS, e.g.
-# REC_ARGS="--episodes-per-snapshot 10") runs in its own process. A training that hits TIME_LIMIT seconds
-# is recorded from the snapshots it has (--skip-train). At DEADLINE seconds after the start, whatever still
-# runs is stopped and everything is packed, so that the device call returns within its limit.
+# Each task runs in its own process: benchmarks/record_all.py --skip-record trains it (PPO-Lagrangian, gpu
+# preset; PPO_ARGS overrides for every task, e.g. PPO_ARGS="--ppo num_updates=300 --ppo snapshot_every=10",
+# and `TASK@FIELD=VALUE+FIELD=VALUE` overrides for one task, applied after PPO_ARGS) and is stopped at
+# TIME_LIMIT seconds if still running; then record_all.py --skip-train records the snapshots it wrote
+# (recording options in REC_ARGS, e.g. REC_ARGS="--episodes-per-snapshot 10 --no-plot"). At DEADLINE seconds
+# after the start, whatever still runs is stopped and everything is packed, so that the device call returns
+# within its limit.
 # Back in $OUT (at most 8 files): records.tar.gz (or records.tar.gz.part-aa, -ab, ... of 15 MiB each;
 # `cat records.tar.gz.part-* | tar xz`) with every task's snapshots, metrics, dataset card, manifest and
 # stats (no HDF5: the datasets regenerate from the snapshots with
@@ -29,17 +30,15 @@ for arg in "$@"; do
   fi
   (
     t0=$(date +%s)
+    # Training under TIME_LIMIT (a cut-off run keeps the snapshots it has written), then the recording.
     # shellcheck disable=SC2086  # PPO_ARGS / REC_ARGS are word lists
-    timeout "$TIME_LIMIT" python benchmarks/record_all.py --tasks "$t" --out "data/gpu/$t" \
-      --runs runs/behaviour ${PPO_ARGS:-} "${task_args[@]}" ${REC_ARGS:-}
-    rc=$?  # 0: the quality bar passed, 1: it did not (the dataset is written either way), 124: cut off
-    echo "[$t] record_all exit status $rc after $(( $(date +%s) - t0 )) s"
-    if [[ $rc == 124 ]]; then
-      # shellcheck disable=SC2086
-      python benchmarks/record_all.py --tasks "$t" --out "data/gpu/$t" --runs runs/behaviour --skip-train \
-        --overwrite ${REC_ARGS:-}
-      echo "[$t] recording from the kept snapshots: exit status $?"
-    fi
+    timeout "$TIME_LIMIT" python benchmarks/record_all.py --tasks "$t" --runs runs/behaviour --skip-record \
+      ${PPO_ARGS:-} "${task_args[@]}"
+    echo "[$t] training exit status $? after $(( $(date +%s) - t0 )) s (124: cut off at TIME_LIMIT)"
+    # shellcheck disable=SC2086
+    python benchmarks/record_all.py --tasks "$t" --out "data/gpu/$t" --runs runs/behaviour --skip-train \
+      ${REC_ARGS:-}
+    echo "[$t] recording exit status $? (0: the quality bar passed, 1: it did not)"
     echo "[$t] wall $(( $(date +%s) - t0 )) s"
   ) > "logs/$t.log" 2>&1 &
   pids+=($!)

@@ -23,7 +23,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 from train.dataset_card import dataset_stats  # noqa: E402
 from train.ppo_config import field_parser, task_config  # noqa: E402
 from train.ppo_lagrangian import train_behaviour  # noqa: E402
-from train.record import record  # noqa: E402
+from train.record import parse_floats, record  # noqa: E402
 from train.snapshots import list_snapshots  # noqa: E402
 
 
@@ -36,14 +36,18 @@ def main(argv=None) -> int:
                    help="one behaviour agent per seed, pooled; the first seeds the recording (default 0)")
     p.add_argument("--preset", choices=("cpu", "gpu"), default="gpu")
     p.add_argument("--skip-train", action="store_true", help="only record from existing snapshots")
+    p.add_argument("--skip-record", action="store_true", help="only train (record later with --skip-train)")
     p.add_argument("--episodes-per-snapshot", type=int, default=20)
-    p.add_argument("--noise-levels", default="0,0.2")
+    p.add_argument("--noise-levels", type=parse_floats, default=(0.0, 0.2),
+                   help="comma-separated action-noise sigmas (default 0,0.2)")
     p.add_argument("--max-per-bin", type=int, default=10)
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--no-plot", action="store_true", help="dataset cards without the scatter plot (no matplotlib)")
     p.add_argument("--ppo", action="append", default=[], metavar="FIELD=VALUE",
                    help="override a PPOLagConfig field of the preset, e.g. --ppo num_updates=300 (repeatable)")
     a = p.parse_args(argv)
+    if a.skip_train and a.skip_record:
+        p.error("--skip-train and --skip-record together leave nothing to do")
     overrides = {}
     for item in a.ppo:
         field, sep, value = item.partition("=")
@@ -65,9 +69,11 @@ def main(argv=None) -> int:
                 print(f"[{task}] no snapshots in {', '.join(map(str, missing))}: recording from the other runs",
                       file=sys.stderr)
                 runs = [r for r in runs if r not in missing]
+        if a.skip_record:
+            continue
         path = record(task, runs, a.out, seed=a.seeds[0], episodes_per_snapshot=a.episodes_per_snapshot,
-                      noise_levels=tuple(float(x) for x in a.noise_levels.split(",")),
-                      max_per_bin=a.max_per_bin, overwrite=a.overwrite, plot=not a.no_plot)
+                      noise_levels=a.noise_levels, max_per_bin=a.max_per_bin, overwrite=a.overwrite,
+                      plot=not a.no_plot)
         s = dataset_stats(path)
         summary[task] = {"file": str(path), "pass": s["pass"],
                          **{k: v["pass"] for k, v in s["criteria"].items()}}

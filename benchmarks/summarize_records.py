@@ -32,11 +32,11 @@ def training_summary(run_dir: pathlib.Path) -> dict:
         return {}
     cfg = json.loads((run_dir / "config.json").read_text())["config"]
     steps = rows[-1]["update"] * cfg["num_envs"] * cfg["unroll_length"]
-    first = rows[0]["seconds"]  # includes the chunk's compilation
+    later = rows[1:]  # every chunk runs the same number of updates; the first one includes the compilation
     return {"updates": rows[-1]["update"], "planned_updates": cfg["num_updates"], "env_steps": steps,
-            "train_seconds": sum(r["seconds"] for r in rows), "first_chunk_seconds": first,
-            "steps_per_second_after_compile": (steps - steps / len(rows)) / max(1e-9, sum(r["seconds"] for r in rows[1:]))
-            if len(rows) > 1 else None}
+            "train_seconds": sum(r["seconds"] for r in rows), "first_chunk_seconds": rows[0]["seconds"],
+            "steps_per_second_after_compile":
+                steps * len(later) / len(rows) / sum(r["seconds"] for r in later) if later else None}
 
 
 def summarize(manifest_path: pathlib.Path, runs_root: pathlib.Path | None, plots: bool) -> dict:
@@ -56,6 +56,10 @@ def summarize(manifest_path: pathlib.Path, runs_root: pathlib.Path | None, plots
     return row
 
 
+def _fmt(x) -> str:
+    return "-" if x is None else f"{x:.2f}"
+
+
 def markdown(rows) -> str:
     lo, hi = str(BUDGETS[0]), str(BUDGETS[-1])
     out = ["| task | trajectories (of episodes) | cost return | safe at " + " / ".join(map(str, BUDGETS))
@@ -63,14 +67,13 @@ def markdown(rows) -> str:
            "|---|---|---|---|---|---|---|"]
     for r in rows:
         b = r["best_safe_reward"]
-        fmt = lambda x: "-" if x is None else f"{x:.2f}"  # noqa: E731
         failed = [k for k, ok in r["bar"].items() if not ok]
         t = r.get("training") or {}
         train = (f"{t['updates']}/{t['planned_updates']} ({t['env_steps'] / 1e6:.1f}M), {t['train_seconds']:.0f}"
                  if t else "-")
         out.append(f"| {r['task']} | {r['trajectories']} ({r['episodes']}) | {r['cost_min']:.0f}-{r['cost_max']:.0f} | "
                    + " / ".join(str(r["safe"][str(k)]) for k in BUDGETS)
-                   + f" | {fmt(b[lo])} -> {fmt(b[hi])} | {'pass' if r['pass'] else 'fails ' + ', '.join(failed)} "
+                   + f" | {_fmt(b[lo])} -> {_fmt(b[hi])} | {'pass' if r['pass'] else 'fails ' + ', '.join(failed)} "
                    f"| {train} |")
     return "\n".join(out) + "\n"
 

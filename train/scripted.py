@@ -44,11 +44,11 @@ The recording (`record_scripted`) follows `train.record`: episodes run in parall
 terminated); the pool is grid-filtered in (cost return, reward return) space (`train.record.grid_filter`), cut
 to `n_traj` trajectories (`train.bundle.select_trajectories`: the reward-cost frontier, half of them safe at
 cost <= 10, the unsafe rest spread over the cost-return ranking), rounded to float16 precision
-(`train.bundle.round_to_float16`) and written as `<EnvId>-<max_cost>-<n_traj>.hdf5` with the constants computed from the written data, a
-`<stem>.json` manifest (generator, sweep, seed, selection, parameters of each kept trajectory) and the dataset
-card (`<stem>.md`, `<stem>.png`). Deterministic given the seed: episode e's level and parameters come from
-fold_in(fold_in(PRNGKey(seed), e), 1), its reset and noise from fold_in(PRNGKey(seed), e), whatever the
-batching; the filter uses numpy's PCG64 seeded with `seed`.
+(`train.bundle.round_to_float16`) and written as `<EnvId>-<max_cost>-<n_traj>.hdf5` with the constants
+computed from the written data, a `<stem>.json` manifest (generator, sweep, seed, selection, parameters of
+each kept trajectory) and the dataset card (`<stem>.md`, `<stem>.png`). Deterministic given the seed:
+episode e's level and parameters come from fold_in(fold_in(PRNGKey(seed), e), 1), its reset and noise from
+fold_in(PRNGKey(seed), e), whatever the batching; the filter uses numpy's PCG64 seeded with `seed`.
 """
 
 from __future__ import annotations

@@ -62,10 +62,10 @@ def save_snapshot(directory: str | os.PathLike, arrays: Any, meta: Mapping[str, 
     sidecar = {"format": FORMAT, **meta, "arrays": {k: [list(v.shape), str(v.dtype)] for k, v in flat.items()}}
     # Sidecar first, npz last, each atomically: a run killed mid-write never leaves a listed snapshot
     # (list_snapshots lists the npz files) without its sidecar, nor a half-written file.
-    atomic_write(str(stem.with_suffix(".json")), json.dumps(sidecar, indent=1, sort_keys=True, default=_jsonable) + "\n")
-    with replaced_atomically(str(stem.with_suffix(".npz")), ".npz") as tmp:
-        with open(tmp, "wb") as f:
-            np.savez(f, **flat)
+    text = json.dumps(sidecar, indent=1, sort_keys=True, default=_jsonable) + "\n"
+    atomic_write(str(stem.with_suffix(".json")), text)
+    with replaced_atomically(str(stem.with_suffix(".npz")), ".npz") as tmp, open(tmp, "wb") as f:
+        np.savez(f, **flat)
     return stem.with_suffix(".npz")
 
 
