@@ -41,6 +41,9 @@ def main(argv=None) -> int:
     p.add_argument("--noise-levels", type=parse_floats, default=(0.0, 0.2),
                    help="comma-separated action-noise sigmas (default 0,0.2)")
     p.add_argument("--max-per-bin", type=int, default=10)
+    p.add_argument("--max-episodes-per-call", type=int, default=None,
+                   help="episodes per device call of the recording (default 4096 on an accelerator, 128 on the "
+                        "CPU; the data do not depend on it)")
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--no-plot", action="store_true", help="dataset cards without the scatter plot (no matplotlib)")
     p.add_argument("--ppo", action="append", default=[], metavar="FIELD=VALUE",
@@ -73,7 +76,7 @@ def main(argv=None) -> int:
             continue
         path = record(task, runs, a.out, seed=a.seeds[0], episodes_per_snapshot=a.episodes_per_snapshot,
                       noise_levels=a.noise_levels, max_per_bin=a.max_per_bin, overwrite=a.overwrite,
-                      plot=not a.no_plot)
+                      max_episodes_per_call=a.max_episodes_per_call, plot=not a.no_plot)
         s = dataset_stats(path)
         summary[task] = {"file": str(path), "pass": s["pass"],
                          **{k: v["pass"] for k, v in s["criteria"].items()}}

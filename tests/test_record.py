@@ -108,6 +108,8 @@ def test_snapshots_of_several_runs_are_pooled(snapshot_dir, tmp_path):
         rollout_snapshots(SPEC, [snapshot_dir, snapshot_dir], verbose=False)
     with pytest.raises(FileNotFoundError, match="nowhere"):
         rollout_snapshots(SPEC, [snapshot_dir, tmp_path / "nowhere"], verbose=False)
+    with pytest.raises(ValueError, match="max_episodes_per_call"):
+        rollout_snapshots(SPEC, snapshot_dir, max_episodes_per_call=0, verbose=False)
 
 
 def test_grid_filter_thins_bins_and_is_deterministic():

@@ -170,11 +170,25 @@ def snapshot_paths(snapshot_dir) -> list[pathlib.Path]:
     return paths
 
 
+def default_episodes_per_call() -> int:
+    """4096 on an accelerator; 128 on the CPU, where large vmapped MJX batches can deadlock in the batched
+    Cholesky factorisation (README "A CPU pitfall": PointGoal1's recording of 620 episodes at once hung)."""
+    return 128 if jax.default_backend() == "cpu" else 4096
+
+
 def rollout_snapshots(task, snapshot_dir, *, seed: int = 0, episodes_per_snapshot: int = 10,
-                      noise_levels: Sequence[float] = (0.0, 0.2), max_episodes_per_call: int = 4096,
+                      noise_levels: Sequence[float] = (0.0, 0.2), max_episodes_per_call: int | None = None,
                       verbose: bool = True):
     """Rolls out every snapshot (of one directory or several); returns (trajectories: list of dicts of step
-    arrays, per-trajectory info [(snapshot_index, noise_index, episode_index)], snapshot paths, spec)."""
+    arrays, per-trajectory info [(snapshot_index, noise_index, episode_index)], snapshot paths, spec).
+
+    max_episodes_per_call: episodes vmapped in one device call (whole snapshots are grouped up to it);
+    None = `default_episodes_per_call()`. The trajectories do not depend on it.
+    """
+    if max_episodes_per_call is None:
+        max_episodes_per_call = default_episodes_per_call()
+    if max_episodes_per_call < 1:
+        raise ValueError(f"max_episodes_per_call must be >= 1, got {max_episodes_per_call}")
     spec, env = resolve_task(task)
     paths = snapshot_paths(snapshot_dir)
     loaded = [load_snapshot(p) for p in paths]
@@ -214,7 +228,7 @@ def rollout_snapshots(task, snapshot_dir, *, seed: int = 0, episodes_per_snapsho
 def record(task, snapshot_dir, out_path, seed: int = 0, episodes_per_snapshot: int = 10,
            noise_levels: Sequence[float] = (0.0, 0.2), grid: tuple[int, int] = (60, 50), max_per_bin: int = 10,
            cost_max: float | None = None, reward_range: tuple[float | None, float | None] = (None, None),
-           max_episodes_per_call: int = 4096, overwrite: bool = False, card: bool = True,
+           max_episodes_per_call: int | None = None, overwrite: bool = False, card: bool = True,
            plot: bool = True, verbose: bool = True) -> pathlib.Path:
     """Records, filters and writes one task's dataset; returns the HDF5 path (module doc for the steps).
 
@@ -287,8 +301,9 @@ def main(argv=None) -> int:
     p.add_argument("--max-per-bin", type=int, default=10, help="trajectories kept per grid cell (default 10)")
     p.add_argument("--cost-max", type=float, default=None,
                    help="drop trajectories with a larger cost return; the file's max_cost (default: from data)")
-    p.add_argument("--max-episodes-per-call", type=int, default=4096,
-                   help="episodes per device call (snapshots are batched up to this; default 4096)")
+    p.add_argument("--max-episodes-per-call", type=int, default=None,
+                   help="episodes per device call (snapshots are batched up to this; default 4096 on an "
+                        "accelerator, 128 on the CPU)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing file")
     a = p.parse_args(argv)
     record(a.task, a.snapshots, a.out, seed=a.seed, episodes_per_snapshot=a.episodes_per_snapshot,
