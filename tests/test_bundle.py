@@ -111,7 +111,16 @@ def test_bundle_has_one_file_per_task_and_stays_small():
     tasks = sorted(json.loads(f.with_suffix(".json").read_text())["task"] for f in files)
     assert tasks == sorted(TASKS)
     assert sum(f.stat().st_size for f in BUNDLED.iterdir()) < 16 * 2**20
-    assert sum(f.stat().st_size for f in BEHAVIOUR.rglob("*") if f.is_file()) < 8 * 2**20
+    # Kept behaviour runs (data/behaviour: recorded tasks; data/behaviour-partial: runs kept for pooling):
+    # small parameter files, not datasets -- under 4 MiB a task and 16 MiB in all.
+    sizes = {}
+    for root in (BEHAVIOUR, BEHAVIOUR.with_name("behaviour-partial")):
+        for f in root.rglob("*"):
+            if f.is_file():
+                task = f.relative_to(root).parts[0]
+                sizes[task] = sizes.get(task, 0) + f.stat().st_size
+    assert sizes and max(sizes.values()) < 4 * 2**20, sizes
+    assert sum(sizes.values()) < 16 * 2**20, sizes
 
 
 @pytest.mark.parametrize("path", _bundled_files(), ids=lambda p: p.name)
