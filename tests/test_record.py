@@ -11,7 +11,7 @@ from _toy_env import toy_spec, write_toy_snapshots
 from copdt_jax import dsrl_io
 from train import networks as nets
 from train.dataset_card import dataset_card, dataset_stats, stats_from_returns
-from train.record import grid_filter, main, record, rollout_snapshots
+from train.record import _STEP_KEYS, grid_filter, main, record, rollout_snapshots
 from train.snapshots import save_snapshot
 
 T = 12
@@ -224,3 +224,34 @@ def test_summary_from_the_manifest_alone_matches_the_file(recorded, tmp_path):
             assert row["best_safe_reward"][b] == pytest.approx(v, rel=1e-5)
     assert manifest.with_suffix(".png").stat().st_size > 1000
     assert f"| {SPEC.name} | {s['trajectories']} (" in mod.markdown([row])
+
+
+def test_episode_loop_stops_early_and_chunks_do_not_change_the_steps():
+    """The chunked while-loop records the same valid steps for any chunk length (T = 12: chunks of 1, 4, 12)
+    and stops once all episodes of the batch have ended: steps past the last chunk that ran stay zero."""
+    from _toy_env import ToyCostEnv
+    from train.record import _chunk_length, make_recording_episode_fn
+
+    assert [_chunk_length(1000, 50), _chunk_length(12, 5), _chunk_length(7, 5), _chunk_length(3, 50)] == [50, 4, 1, 3]
+    env = ToyCostEnv(terminate_above=0.8)
+    act = lambda p, obs, t, key: p * obs + 0.3 * jax.random.normal(key, (2,))  # noqa: E731
+    keys = jax.random.split(jax.random.PRNGKey(3), 8)
+    outs = {c: jax.jit(jax.vmap(make_recording_episode_fn(env, act, T, chunk=c), in_axes=(None, 0)))(
+        jax.numpy.float32(0.5), keys) for c in (1, 4, 12)}
+    ref = outs[12]
+    lengths = ref["valid"].sum(1)
+    assert lengths.min() < T  # some episodes terminate
+    for c, out in outs.items():
+        np.testing.assert_array_equal(out["valid"], ref["valid"])
+        for k in _STEP_KEYS:
+            m = ref["valid"][..., None] if out[k].ndim == 3 else ref["valid"]
+            np.testing.assert_array_equal(np.where(m, out[k], 0), np.where(m, ref[k], 0), err_msg=f"{k}, chunk {c}")
+    # One episode alone (no batch): with chunks of 1, nothing is computed after its end.
+    single = jax.jit(make_recording_episode_fn(env, act, T, chunk=1))
+    for key in keys:
+        out = single(jax.numpy.float32(0.5), key)
+        n = int(out["valid"].sum())
+        if n < T:
+            assert not out["observations"][n:].any() and not out["valid"][n:].any()
+            return
+    pytest.fail("no episode terminated before the time limit")
