@@ -8,7 +8,8 @@ A policy is a pair of pure functions (the CoPDT deployment step fits, see `copdt
 Correctness rules (users of other tools have been bitten here):
   * every episode starts from its own fresh random initial state (its own reset key);
   * returns, costs and lengths stop accumulating at the episode's first `done` (termination) or at the
-    time limit; nothing after the first done counts (the env is stepped on, but masked);
+    time limit; nothing after the first done counts (the env is stepped on to the end of the 50-step
+    chunk, masked, and the loop stops once every episode of the batch has ended: `copdt_jax.loops`);
   * `last_cost` handed to `act` is the previous step's cost (0 at the first step), so a CTG is updated as
     C_{t+1} = C_t - c_t.
 
@@ -28,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from copdt_jax import sharding
+from copdt_jax import loops, sharding
 
 PolicyInit = Callable[[Any, Any, jax.Array], Any]
 PolicyAct = Callable[[Any, Any, jax.Array, jax.Array, jax.Array], tuple[jax.Array, Any]]
@@ -69,7 +70,8 @@ def make_episode_fn(env, init: PolicyInit, act: PolicyAct, episode_length: int, 
             return (env_state, policy_state, c, r, alive, ret, cost, length), None
 
         carry = (env_state, policy_state, zero, zero, jnp.ones((), jnp.float32), zero, zero, zero)
-        carry, _ = jax.lax.scan(step, carry, jax.random.split(key_steps, episode_length))
+        carry, _ = loops.scan_while(step, carry, jax.random.split(key_steps, episode_length),
+                                    alive=lambda c: c[4] > 0)
         ret, cost, length = carry[-3:]
         return EpisodeStats(reward_return=ret, cost_return=cost, length=length.astype(jnp.int32))
 

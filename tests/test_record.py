@@ -230,9 +230,8 @@ def test_episode_loop_stops_early_and_chunks_do_not_change_the_steps():
     """The chunked while-loop records the same valid steps for any chunk length (T = 12: chunks of 1, 4, 12)
     and stops once all episodes of the batch have ended: steps past the last chunk that ran stay zero."""
     from _toy_env import ToyCostEnv
-    from train.record import _chunk_length, make_recording_episode_fn
+    from train.record import make_recording_episode_fn
 
-    assert [_chunk_length(1000, 50), _chunk_length(12, 5), _chunk_length(7, 5), _chunk_length(3, 50)] == [50, 4, 1, 3]
     env = ToyCostEnv(terminate_above=0.8)
     act = lambda p, obs, t, key: p * obs + 0.3 * jax.random.normal(key, (2,))  # noqa: E731
     keys = jax.random.split(jax.random.PRNGKey(3), 8)

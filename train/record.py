@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from copdt_jax import dsrl_io
+from copdt_jax import dsrl_io, loops
 from eval.report import atomic_write
 from train import networks as nets
 from train.dataset_card import dataset_card, dataset_stats  # noqa: F401  (re-exported)
@@ -45,27 +45,18 @@ from train.snapshots import list_snapshots, load_snapshot
 _STEP_KEYS = ("observations", "next_observations", "actions", "rewards", "costs", "terminals", "timeouts")
 
 
-def _chunk_length(episode_length: int, target: int) -> int:
-    """The largest divisor of episode_length that is <= target (so chunks tile the episode exactly)."""
-    return max(d for d in range(1, max(1, min(target, episode_length)) + 1) if episode_length % d == 0)
-
-
 def make_recording_episode_fn(env, act, episode_length: int, chunk: int = 50):
     """`episode(params, key) -> dict of [T, ...] arrays + "valid" [T]` for ONE episode of
     `act(params, obs, t, key) -> action`: DSRL's step keys, recorded up to and including the first done
     (later steps are masked by "valid"; their other entries are zeros or the frozen state).
 
-    The time loop is a `lax.while_loop` over chunks of `chunk` steps (a `lax.scan` each; the chunk length is
-    the largest divisor of T not above `chunk`) that stops once the episode has ended. Under vmap it runs
-    until every episode of the batch has ended, so batches of terminating tasks (Hopper, Walker2d, Ant)
-    stop early. The recorded steps do not depend on `chunk` (step t always uses the t-th key)."""
-    size = _chunk_length(episode_length, chunk)
-    num_chunks = episode_length // size
+    The time loop is `copdt_jax.loops.scan_while` (chunks of `chunk` steps; it stops once the episode has
+    ended, under vmap once every episode of the batch has), so batches of terminating tasks (Hopper,
+    Walker2d, Ant) stop early. The recorded steps do not depend on `chunk` (step t always uses key t)."""
 
     def episode(params, key):
         key_reset, key_steps = jax.random.split(key)
         state = env.reset(key_reset)
-        step_keys = jax.random.split(key_steps, episode_length)
 
         def step(carry, xs):
             state, alive = carry
@@ -79,20 +70,9 @@ def make_recording_episode_fn(env, act, episode_length: int, chunk: int = 50):
             state = jax.tree.map(lambda n, o: jnp.where(alive, n, o), nstate, state)
             return (state, alive & ~term), out
 
-        def run_chunk(carry):
-            i, state, alive, buf = carry
-            t0 = i * size
-            xs = (jax.lax.dynamic_slice_in_dim(step_keys, t0, size), t0 + jnp.arange(size))
-            (state, alive), out = jax.lax.scan(step, (state, alive), xs)
-            buf = jax.tree.map(lambda b, o: jax.lax.dynamic_update_slice_in_dim(b, o, t0, 0), buf, out)
-            return i + 1, state, alive, buf
-
-        out_shapes = jax.eval_shape(lambda c: step(c, (step_keys[0], jnp.int32(0)))[1],
-                                    (state, jnp.array(True)))
-        buf = jax.tree.map(lambda s: jnp.zeros((episode_length,) + s.shape, s.dtype), out_shapes)
-        carry = (jnp.int32(0), state, jnp.array(True), buf)
-        *_, buf = jax.lax.while_loop(lambda c: (c[0] < num_chunks) & c[2], run_chunk, carry)
-        return buf
+        xs = (jax.random.split(key_steps, episode_length), jnp.arange(episode_length))
+        _, out = loops.scan_while(step, (state, jnp.array(True)), xs, alive=lambda c: c[1], chunk=chunk)
+        return out
 
     return episode
 
