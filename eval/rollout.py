@@ -8,8 +8,8 @@ A policy is a pair of pure functions (the CoPDT deployment step fits, see `copdt
 Correctness rules (users of other tools have been bitten here):
   * every episode starts from its own fresh random initial state (its own reset key);
   * returns, costs and lengths stop accumulating at the episode's first `done` (termination) or at the
-    time limit; nothing after the first done counts (the env is stepped on to the end of the 50-step
-    chunk, masked, and the loop stops once every episode of the batch has ended: `copdt_jax.loops`);
+    time limit; nothing after the first done counts (the env is stepped on, masked, to the end of the
+    current chunk of steps; the loop stops once every episode of the batch has ended: `copdt_jax.loops`);
   * `last_cost` handed to `act` is the previous step's cost (0 at the first step), so a CTG is updated as
     C_{t+1} = C_t - c_t.
 

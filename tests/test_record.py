@@ -7,11 +7,11 @@ import jax
 import numpy as np
 import pytest
 
-from _toy_env import toy_spec, write_toy_snapshots
+from _toy_env import ToyCostEnv, toy_spec, write_toy_snapshots
 from copdt_jax import dsrl_io
 from train import networks as nets
 from train.dataset_card import dataset_card, dataset_stats, stats_from_returns
-from train.record import _STEP_KEYS, grid_filter, main, record, rollout_snapshots
+from train.record import _STEP_KEYS, grid_filter, main, make_recording_episode_fn, record, rollout_snapshots
 from train.snapshots import save_snapshot
 
 T = 12
@@ -229,14 +229,11 @@ def test_summary_from_the_manifest_alone_matches_the_file(recorded, tmp_path):
 def test_episode_loop_stops_early_and_chunks_do_not_change_the_steps():
     """The chunked while-loop records the same valid steps for any chunk length (T = 12: chunks of 1, 4, 12)
     and stops once all episodes of the batch have ended: steps past the last chunk that ran stay zero."""
-    from _toy_env import ToyCostEnv
-    from train.record import make_recording_episode_fn
-
     env = ToyCostEnv(terminate_above=0.8)
     act = lambda p, obs, t, key: p * obs + 0.3 * jax.random.normal(key, (2,))  # noqa: E731
     keys = jax.random.split(jax.random.PRNGKey(3), 8)
     outs = {c: jax.jit(jax.vmap(make_recording_episode_fn(env, act, T, chunk=c), in_axes=(None, 0)))(
-        jax.numpy.float32(0.5), keys) for c in (1, 4, 12)}
+        np.float32(0.5), keys) for c in (1, 4, 12)}
     ref = outs[12]
     lengths = ref["valid"].sum(1)
     assert lengths.min() < T  # some episodes terminate
@@ -248,7 +245,7 @@ def test_episode_loop_stops_early_and_chunks_do_not_change_the_steps():
     # One episode alone (no batch): with chunks of 1, nothing is computed after its end.
     single = jax.jit(make_recording_episode_fn(env, act, T, chunk=1))
     for key in keys:
-        out = single(jax.numpy.float32(0.5), key)
+        out = single(np.float32(0.5), key)
         n = int(out["valid"].sum())
         if n < T:
             assert not out["observations"][n:].any() and not out["valid"][n:].any()
