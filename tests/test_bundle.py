@@ -112,7 +112,9 @@ def test_bundle_has_one_file_per_task_and_stays_small():
     assert tasks == sorted(TASKS)
     assert sum(f.stat().st_size for f in BUNDLED.iterdir()) < 16 * 2**20
     # Kept behaviour runs (data/behaviour: recorded tasks; data/behaviour-partial: runs kept for pooling):
-    # small parameter files, not datasets -- under 4 MiB a task and 16 MiB in all.
+    # small parameter files, not datasets -- under 4 MiB a task and 32 MiB in all. The snapshots hold only
+    # the actor and the observation normaliser: about 90 kB each for a 128x128 navigation agent (2.7-3 MB
+    # a 31-snapshot run), 20-30 kB for a 64x64 velocity agent.
     sizes = {}
     for root in (BEHAVIOUR, BEHAVIOUR.with_name("behaviour-partial")):
         for f in root.rglob("*"):
@@ -120,7 +122,7 @@ def test_bundle_has_one_file_per_task_and_stays_small():
                 task = f.relative_to(root).parts[0]
                 sizes[task] = sizes.get(task, 0) + f.stat().st_size
     assert sizes and max(sizes.values()) < 4 * 2**20, sizes
-    assert sum(sizes.values()) < 16 * 2**20, sizes
+    assert sum(sizes.values()) < 32 * 2**20, sizes
 
 
 @pytest.mark.parametrize("path", _bundled_files(), ids=lambda p: p.name)
