@@ -5,7 +5,10 @@
 For every recording manifest (`<stem>.json` written by `train.record.record`) under the given directories:
 trajectories, cost-return range, safe trajectories per budget, best safe reward at the lowest / highest
 budget and the quality bar (`train.dataset_card.stats_from_returns` on the manifest's `kept_returns`), plus
-the behaviour run's training steps and seconds (its `metrics.jsonl`). `--plots` draws the reward-vs-cost
+the training steps and seconds of every behaviour run the recording pooled (the `metrics.jsonl` of each
+snapshot directory the manifest lists; `--runs ROOT` finds a directory recorded elsewhere, e.g. on the GPU box,
+as `ROOT/<task>/<its last path component>`, and an older manifest's run as `ROOT/<task>/seed<seed>`).
+`--plots` draws the reward-vs-cost
 scatter `<stem>.png` next to each manifest (a card written with `--no-plot` links none). Prints a Markdown
 table, and the rows as JSON lines with `--json`.
 """
@@ -39,6 +42,40 @@ def training_summary(run_dir: pathlib.Path) -> dict:
                 steps * len(later) / len(rows) / sum(r["seconds"] for r in later) if later else None}
 
 
+def run_dirs(manifest: dict, runs_root: pathlib.Path | None) -> list[pathlib.Path | None]:
+    """The behaviour-run directory of each snapshot directory the recording pooled, in the manifest's order.
+
+    A directory is taken as recorded if it exists, else as `<runs_root>/<task>/<its last component>`; a
+    manifest without a snapshot list gives `<runs_root>/<task>/seed<seed>`. None where no directory is found.
+    """
+    dirs = list(dict.fromkeys(s["dir"] for s in manifest.get("snapshots", [])))
+    if not dirs:
+        return [runs_root / manifest["task"] / f"seed{manifest['seed']}"] if runs_root is not None else []
+    found = []
+    for d in map(pathlib.Path, dirs):
+        candidates = [d] + ([runs_root / manifest["task"] / d.name] if runs_root is not None else [])
+        found.append(next((c for c in candidates if (c / "metrics.jsonl").exists()), None))
+    return found
+
+
+def _run_summary(run_dir: pathlib.Path | None) -> dict:
+    t = training_summary(run_dir) if run_dir is not None else {}
+    return dict(t, dir=str(run_dir)) if t else {}
+
+
+def pooled_training(summaries: list[dict]) -> dict:
+    """One run's summary as is; several runs' updates, env steps and seconds summed (over the runs found; the
+    rate is the mean of theirs), each run's summary under 'runs' ({} for one not found)."""
+    done = [t for t in summaries if t]
+    if len(summaries) <= 1 or not done:
+        return done[0] if done else {}
+    total = {k: sum(t[k] for t in done) for k in ("updates", "planned_updates", "env_steps", "train_seconds")}
+    rates = [t["steps_per_second_after_compile"] for t in done]
+    total["steps_per_second_after_compile"] = (
+        sum(rates) / len(rates) if rates and None not in rates else None)  # mean over the runs
+    return {**total, "runs": summaries}
+
+
 def summarize(manifest_path: pathlib.Path, runs_root: pathlib.Path | None, plots: bool) -> dict:
     m = json.loads(manifest_path.read_text())
     if "kept_returns" not in m:
@@ -49,8 +86,9 @@ def summarize(manifest_path: pathlib.Path, runs_root: pathlib.Path | None, plots
            "trajectories": s["trajectories"], "transitions": m["transitions"], "cost_min": min(crets),
            "cost_max": max(crets), "safe": s["safe_count"], "best_safe_reward": s["best_safe_reward"],
            "bar": {k: v["pass"] for k, v in s["criteria"].items()}, "pass": s["pass"]}
-    if runs_root is not None:
-        row["training"] = training_summary(runs_root / m["task"] / f"seed{m['seed']}")
+    dirs = run_dirs(m, runs_root)
+    if dirs:
+        row["training"] = pooled_training([_run_summary(d) for d in dirs])
     if plots:
         plot_returns(crets, rets, f"{m['task']}: {len(rets)} trajectories", manifest_path.with_suffix(".png"))
     return row
@@ -71,6 +109,9 @@ def markdown(rows) -> str:
         t = r.get("training") or {}
         train = (f"{t['updates']}/{t['planned_updates']} ({t['env_steps'] / 1e6:.1f}M), {t['train_seconds']:.0f}"
                  if t else "-")
+        if "runs" in t:
+            found = sum(bool(x) for x in t["runs"])
+            train = f"{len(t['runs'])} runs pooled ({found} found): {train}"
         out.append(f"| {r['task']} | {r['trajectories']} ({r['episodes']}) | {r['cost_min']:.0f}-{r['cost_max']:.0f} | "
                    + " / ".join(str(r["safe"][str(k)]) for k in BUDGETS)
                    + f" | {_fmt(b[lo])} -> {_fmt(b[hi])} | {'pass' if r['pass'] else 'fails ' + ', '.join(failed)} "

@@ -202,16 +202,22 @@ def test_copdt_passes_options_first_arguments_to_the_recording_commands(tmp_path
     assert json.loads(capsys.readouterr().out)["trajectories"] == 62
 
 
-def test_summary_from_the_manifest_alone_matches_the_file(recorded, tmp_path):
-    """benchmarks/summarize_records.py reads a recording's manifest (no HDF5) and gets the file's stats."""
+def _summarize_records_module():
     import importlib.util
     import pathlib
-    import shutil
 
     script = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "summarize_records.py"
     spec = importlib.util.spec_from_file_location("summarize_records", script)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
+    return mod
+
+
+def test_summary_from_the_manifest_alone_matches_the_file(recorded, tmp_path):
+    """benchmarks/summarize_records.py reads a recording's manifest (no HDF5) and gets the file's stats."""
+    import shutil
+
+    mod = _summarize_records_module()
     manifest = tmp_path / recorded.with_suffix(".json").name  # the manifest without its HDF5 beside it
     shutil.copy(recorded.with_suffix(".json"), manifest)
     row = mod.summarize(manifest, None, plots=True)
@@ -224,6 +230,39 @@ def test_summary_from_the_manifest_alone_matches_the_file(recorded, tmp_path):
             assert row["best_safe_reward"][b] == pytest.approx(v, rel=1e-5)
     assert manifest.with_suffix(".png").stat().st_size > 1000
     assert f"| {SPEC.name} | {s['trajectories']} (" in mod.markdown([row])
+
+
+def test_summary_reports_every_pooled_behaviour_run(tmp_path):
+    """A recording pooled from two runs (one where the manifest says, one moved under --runs, one lost) gets
+    each run's training figures and their sums: hand-made metrics.jsonl files, hand-summed."""
+    mod = _summarize_records_module()
+
+    def run(d, num_envs, rows):
+        d.mkdir(parents=True)
+        (d / "config.json").write_text(json.dumps({"config": {"num_envs": num_envs, "unroll_length": 10,
+                                                              "num_updates": 4}}))
+        (d / "metrics.jsonl").write_text("".join(json.dumps({"update": u, "seconds": t}) + "\n" for u, t in rows))
+
+    run(tmp_path / "here" / "seed0", 2, [(2, 30.0), (4, 10.0)])  # 80 steps; 40 steps in 10 s after compiling
+    run(tmp_path / "runs" / "Hand" / "seed1", 4, [(2, 20.0), (4, 5.0)])  # 160 steps; 80 in 5 s
+    snaps = [{"dir": str(tmp_path / "here" / "seed0"), "file": "a"}, {"dir": str(tmp_path / "here" / "seed0"),
+             "file": "b"}, {"dir": "/device/runs/Hand/seed1", "file": "a"}, {"dir": "/gone/seed7", "file": "a"}]
+    manifest = tmp_path / "OfflineHand-v0-3-2.json"
+    manifest.write_text(json.dumps({"task": "Hand", "file": "x.hdf5", "seed": 0, "episodes_rolled_out": 4,
+                                    "transitions": 20, "snapshots": snaps,
+                                    "kept_returns": [[1.0, 0.0, 10], [2.0, 3.0, 10]]}))
+    t = mod.summarize(manifest, tmp_path / "runs", plots=False)["training"]
+    assert [r.get("dir") for r in t["runs"]] == [str(tmp_path / "here" / "seed0"),
+                                                 str(tmp_path / "runs" / "Hand" / "seed1"), None]
+    assert [r.get("env_steps") for r in t["runs"]] == [80, 160, None]
+    assert (t["updates"], t["planned_updates"], t["env_steps"], t["train_seconds"]) == (8, 8, 240, 65.0)
+    assert t["steps_per_second_after_compile"] == pytest.approx((40 / 10 + 80 / 5) / 2)
+    assert "3 runs pooled (2 found): 8/8 (0.0M), 65 |" in mod.markdown([mod.summarize(manifest, tmp_path / "runs",
+                                                                                      plots=False)])
+    one = dict(json.loads(manifest.read_text()), snapshots=snaps[:2])
+    manifest.write_text(json.dumps(one))  # one run: its own figures, no 'runs'
+    t1 = mod.summarize(manifest, None, plots=False)["training"]
+    assert t1["env_steps"] == 80 and t1["train_seconds"] == 40.0 and "runs" not in t1
 
 
 def test_episode_loop_stops_early_and_chunks_do_not_change_the_steps():
