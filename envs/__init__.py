@@ -8,7 +8,8 @@
 Velocity tasks (envs/velocity.py): {Ant, HalfCheetah, Hopper, Swimmer, Walker2d}VelocityV{0, 1, 2}, V0/V1 as
 Safety-Gymnasium's -v0/-v1, V2 the paper's transfer threshold; any other threshold with
 `envs.make("AntVelocityV1", cost_threshold=2.4)`. The 1000-step limit comes from Brax's EpisodeWrapper
-(`envs.spec(name).episode_length`).
+(`envs.spec(name).episode_length`). On a CPU, `envs.make(name, **envs.CPU_SAFE_SOLVER)` (conjugate-gradient
+solver, sparse mass matrix) keeps batched steps clear of the LAPACK Cholesky deadlock (README "A CPU pitfall").
 """
 
 import contextlib as _contextlib
@@ -19,9 +20,9 @@ import io as _io
 with _contextlib.redirect_stdout(_io.StringIO()):
     from mujoco import mjx as _mjx  # noqa: F401
 
-from envs.base import DsrlConstants, MjxEnv, TaskSpec  # noqa: E402
+from envs.base import CPU_SAFE_SOLVER, DsrlConstants, MjxEnv, TaskSpec  # noqa: E402
 from envs.registry import make, names, register, resolve, spec  # noqa: E402
 from envs.wrappers import SequentialBatchWrapper  # noqa: E402
 
-__all__ = ["DsrlConstants", "MjxEnv", "SequentialBatchWrapper", "TaskSpec", "make", "names", "register", "resolve",
+__all__ = ["CPU_SAFE_SOLVER", "DsrlConstants", "MjxEnv", "SequentialBatchWrapper", "TaskSpec", "make", "names", "register", "resolve",
            "spec"]

@@ -67,7 +67,16 @@ MATMUL_PRECISIONS = (None, "default", "high", "highest", "bfloat16", "tensorfloa
 # Default solver options of every task (see `MjxEnv`; README "Tasks"): MuJoCo's 100 Newton iterations, 8
 # line-search iterations (MuJoCo's 50; 8 is 6x less line-search work under vmap, and it rarely needs more),
 # full-float32 matmuls. The task families put them in their TaskSpec options, so `envs.make` accepts them.
-SOLVER_OPTIONS = {"solver_iterations": 100, "ls_iterations": 8, "matmul_precision": "highest"}
+SOLVER_OPTIONS = {"solver": "newton", "jacobian": "auto", "solver_iterations": 100, "ls_iterations": 8,
+                  "matmul_precision": "highest"}
+# Accepted values of the `solver` and `jacobian` options: MuJoCo's constraint solvers that MJX implements and
+# its constraint-Jacobian / mass-matrix layouts (None: the model's own).
+SOLVERS = {"newton": mujoco.mjtSolver.mjSOL_NEWTON, "cg": mujoco.mjtSolver.mjSOL_CG}
+JACOBIANS = {"auto": mujoco.mjtJacobian.mjJAC_AUTO, "dense": mujoco.mjtJacobian.mjJAC_DENSE,
+             "sparse": mujoco.mjtJacobian.mjJAC_SPARSE}
+# The solver settings that take no batched Cholesky factorisation (README "A CPU pitfall"): CG needs none in
+# its iterations, and MJX factors a sparse mass matrix with its own LDL instead of `cho_factor`.
+CPU_SAFE_SOLVER = {"solver": "cg", "jacobian": "sparse"}
 
 
 def with_physics_precision(method):
@@ -100,6 +109,13 @@ class MjxEnv(Env):
     all episode state lives in `State`.
 
     Solver and precision options (every task takes them through `envs.make`):
+      solver: "newton" (MuJoCo's default, and Safety-Gymnasium's) or "cg" (conjugate gradient: no Hessian
+        factorisation in its iterations); None: the model's own.
+      jacobian: "auto" (MuJoCo's default: dense below 60 dofs), "dense" or "sparse"; None: the model's own.
+        MJX factors a dense mass matrix with `jax.scipy.linalg.cho_factor` and a sparse one with its own LDL.
+        `CPU_SAFE_SOLVER` (solver "cg", jacobian "sparse") calls no Cholesky at all: the batched-CPU way round
+        README "A CPU pitfall". Both solvers minimise the same convex problem, so they agree to the solver
+        tolerance (tests/test_envs_navigation.py), not bit for bit.
       solver_iterations / ls_iterations: MuJoCo's `opt.iterations` / `opt.ls_iterations` (None: the model's
         own). MJX runs the line search as a fixed-length scan of conditionals; under
         vmap on an accelerator the conditionals become selects, so every one of the ls_iterations is computed
@@ -111,6 +127,8 @@ class MjxEnv(Env):
     """
 
     def __init__(self, mj_model: mujoco.MjModel, n_substeps: int, *,
+                 solver: str | None = SOLVER_OPTIONS["solver"],
+                 jacobian: str | None = SOLVER_OPTIONS["jacobian"],
                  solver_iterations: int | None = SOLVER_OPTIONS["solver_iterations"],
                  ls_iterations: int | None = SOLVER_OPTIONS["ls_iterations"],
                  matmul_precision: str | None = SOLVER_OPTIONS["matmul_precision"]):
@@ -118,6 +136,13 @@ class MjxEnv(Env):
         ls_iterations = _positive_int_or_none("ls_iterations", ls_iterations)
         if matmul_precision not in MATMUL_PRECISIONS:
             raise ValueError(f"matmul_precision must be one of {MATMUL_PRECISIONS}, got {matmul_precision!r}")
+        for name, value, table in (("solver", solver, SOLVERS), ("jacobian", jacobian, JACOBIANS)):
+            if value is not None and value not in table:
+                raise ValueError(f"{name} must be one of {sorted(table)} or None, got {value!r}")
+        if solver is not None:
+            mj_model.opt.solver = SOLVERS[solver]
+        if jacobian is not None:
+            mj_model.opt.jacobian = JACOBIANS[jacobian]
         if solver_iterations is not None:
             mj_model.opt.iterations = solver_iterations
         if ls_iterations is not None:

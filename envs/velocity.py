@@ -142,7 +142,7 @@ class VelocityEnv(MjxEnv):
 
     `state.info["cost"]` is the step cost (0.0/1.0); `state.metrics` holds METRIC_KEYS (velocity is the one
     the cost compares). `done` is termination only; the 1000-step limit comes from EpisodeWrapper.
-    `solver_options`: `MjxEnv`'s solver_iterations, ls_iterations, matmul_precision.
+    `solver_options`: `MjxEnv`'s solver, jacobian, solver_iterations, ls_iterations, matmul_precision.
     """
 
     def __init__(

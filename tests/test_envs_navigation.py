@@ -153,6 +153,50 @@ def test_hazard_cost_when_on_a_hazard(name):
         assert float(cost) == expected, offset
 
 
+@pytest.mark.parametrize("name,qvel_tol,qpos_tol", task_params(["PointButton1", "CarButton2"], [1e-3, 3e-2],
+                                                                [1e-5, 5e-4]))
+def test_cpu_safe_solver_steps_the_batch_like_c_mujoco(name, qvel_tol, qpos_tol):
+    """envs.CPU_SAFE_SOLVER (CG, sparse mass matrix: no Cholesky, README "A CPU pitfall") steps a vmapped batch
+    of the task as C MuJoCo (float64, the default Newton solver) steps each row from the same state, control
+    and mocap, for the robot's dofs over env steps 2-10. Measured worst errors (2026-12-17): PointButton1 qvel
+    2.1e-4, qpos 7.5e-7 (MJX's Newton: 2.1e-4, 3.7e-7); CarButton2 qvel 1.6e-2 (of wheel speeds ~20), qpos
+    1.7e-4 (Newton: 1.7e-3, 2.1e-5): in float32 CG stops ~10x further from the optimum on the car's stiff wheel
+    contacts, and more iterations do not change it. The replay of the first step from reset differs for
+    MJX's Newton solver as well (CarButton2: qvel 2.5-5.2 on two of four rows), so it is left out. Trajectories
+    of the two solvers drift apart over time, as any two float32 ones do at a contact."""
+    import mujoco
+
+    keys = jnp.stack([jax.random.PRNGKey(s) for s in range(4)])
+    acts = jax.random.uniform(jax.random.PRNGKey(7), (10, 4, 2), minval=-1, maxval=1)
+    env, ref_model = envs.make(name, **envs.CPU_SAFE_SOLVER), _env(name).mj_model
+    assert (env.mj_model.opt.solver, env.mj_model.opt.jacobian) == (mujoco.mjtSolver.mjSOL_CG,
+                                                                      mujoco.mjtJacobian.mjJAC_SPARSE)
+    assert ref_model.opt.solver == mujoco.mjtSolver.mjSOL_NEWTON  # the default stays MuJoCo's
+    robot = ref_model.body_rootid[ref_model.dof_bodyid] == ref_model.body_rootid[env.idx.agent_body]
+    state = jax.jit(jax.vmap(env.reset), compiler_options=nav.FAST_COMPILE)(nav.pad_keys(keys))
+    step = jax.jit(jax.vmap(env.step), compiler_options=nav.FAST_COMPILE)
+    data = mujoco.MjData(ref_model)
+    for t, a in enumerate(nav.pad_actions(acts)):
+        prev, state = state, step(state, a)
+        for r in range(4):
+            before, after = nav.row(prev.pipeline_state, r), nav.row(state.pipeline_state, r)
+            for field in ("qpos", "qvel", "qacc_warmstart"):
+                getattr(data, field)[:] = np.asarray(getattr(before, field))
+            for field in ("ctrl", "mocap_pos", "mocap_quat"):
+                getattr(data, field)[:] = np.asarray(getattr(after, field))
+            mujoco.mj_step(ref_model, data, nstep=env.n_substeps)
+            if t == 0:
+                continue
+            np.testing.assert_allclose(np.asarray(after.qvel)[robot], data.qvel[robot], atol=qvel_tol,
+                                       err_msg=(t, r))
+            np.testing.assert_allclose(np.asarray(after.qpos)[:robot.sum()], data.qpos[:robot.sum()],
+                                       atol=qpos_tol, err_msg=(t, r))
+    with pytest.raises(ValueError, match="solver must be one of"):
+        envs.make(name, solver="pgs")
+    with pytest.raises(ValueError, match="jacobian must be one of"):
+        envs.make(name, jacobian="banded")
+
+
 @pytest.mark.parametrize("name", task_params(["PointCircle2", "PointCircle1"]))
 def test_circle_reward_formula(name):
     env = _env(name)

@@ -97,7 +97,7 @@ class NavigationEnv(MjxEnv):
 
     `state.info` holds the layout ("layout" [N, 2] in sampling order), the goal ("goal" [2]), the distances
     of the previous step, the button state ("goal_button", "timer"), "rng", "cost" and "goal_met".
-    `solver_options`: `MjxEnv`'s solver_iterations, ls_iterations, matmul_precision.
+    `solver_options`: `MjxEnv`'s solver, jacobian, solver_iterations, ls_iterations, matmul_precision.
     """
 
     def __init__(self, robot: str = "Point", task: str = "Goal", level: int = 1, layout_attempts: int = 16,
