@@ -21,7 +21,7 @@ import sys
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
 from train.dataset_card import dataset_stats  # noqa: E402
-from train.ppo_config import field_parser, task_config  # noqa: E402
+from train.ppo_config import add_env_option_argument, field_parser, resolve_task, task_config  # noqa: E402
 from train.ppo_lagrangian import train_behaviour  # noqa: E402
 from train.record import parse_floats, record  # noqa: E402
 from train.snapshots import list_snapshots  # noqa: E402
@@ -48,6 +48,7 @@ def main(argv=None) -> int:
     p.add_argument("--no-plot", action="store_true", help="dataset cards without the scatter plot (no matplotlib)")
     p.add_argument("--ppo", action="append", default=[], metavar="FIELD=VALUE",
                    help="override a PPOLagConfig field of the preset, e.g. --ppo num_updates=300 (repeatable)")
+    add_env_option_argument(p)
     a = p.parse_args(argv)
     if a.skip_train and a.skip_record:
         p.error("--skip-train and --skip-record together leave nothing to do")
@@ -61,15 +62,16 @@ def main(argv=None) -> int:
         except (ValueError, TypeError) as e:
             p.error(f"--ppo expects FIELD=VALUE with a PPOLagConfig field, got {item!r}: {e}")
     summary = {}
-    for task in [t for t in a.tasks.split(",") if t]:
-        runs = [pathlib.Path(a.runs) / task / f"seed{seed}" for seed in a.seeds]
+    for name in [t for t in a.tasks.split(",") if t]:
+        task, _ = resolve_task(name, dict(a.env_options))
+        runs = [pathlib.Path(a.runs) / task.name / f"seed{seed}" for seed in a.seeds]
         if not a.skip_train:
             for seed, snaps in zip(a.seeds, runs):
                 train_behaviour(task, snaps, task_config(task, a.preset, **overrides), seed=seed)
         else:  # regeneration after a cut-off training: the runs that got as far as a snapshot
             missing = [r for r in runs if not list_snapshots(r)]
             if missing and len(missing) < len(runs):
-                print(f"[{task}] no snapshots in {', '.join(map(str, missing))}: recording from the other runs",
+                print(f"[{task.name}] no snapshots in {', '.join(map(str, missing))}: recording from the other runs",
                       file=sys.stderr)
                 runs = [r for r in runs if r not in missing]
         if a.skip_record:
@@ -78,7 +80,7 @@ def main(argv=None) -> int:
                       noise_levels=a.noise_levels, max_per_bin=a.max_per_bin, overwrite=a.overwrite,
                       max_episodes_per_call=a.max_episodes_per_call, plot=not a.no_plot)
         s = dataset_stats(path)
-        summary[task] = {"file": str(path), "pass": s["pass"],
+        summary[task.name] = {"file": str(path), "pass": s["pass"],
                          **{k: v["pass"] for k, v in s["criteria"].items()}}
     print(json.dumps(summary, indent=1))
     return 0 if all(v["pass"] for v in summary.values()) else 1

@@ -69,16 +69,16 @@ def spec(name: str) -> TaskSpec:
 
 def make(name: str, **options: Any) -> Env:
     """Builds the task's environment; `options` override the task's defaults (e.g. `cost_threshold=2.0`)."""
-    task = spec(name)
-    known = set(task.options)
-    unknown = set(options) - known
-    if unknown:
-        raise TypeError(
-            f"task {task.name!r} got unknown option(s) {sorted(unknown)}; it accepts {sorted(known)}"
-        )
-    return task.factory(**{**task.options, **options})
+    task = with_options(spec(name), **options)
+    return task.factory(**task.options)
 
 
 def with_options(task: TaskSpec, **options: Any) -> TaskSpec:
-    """A copy of `task` whose defaults are overridden (used to derive e.g. a new velocity threshold)."""
+    """A copy of `task` whose defaults are overridden (e.g. a new velocity threshold, `envs.CPU_SAFE_SOLVER`);
+    TypeError naming an option the task does not take."""
+    unknown = set(options) - set(task.options)
+    if unknown:
+        raise TypeError(
+            f"task {task.name!r} got unknown option(s) {sorted(unknown)}; it accepts {sorted(task.options)}"
+        )
     return dataclasses.replace(task, options={**task.options, **options})

@@ -13,7 +13,8 @@ from _toy_env import toy_spec
 from train import snapshots
 from train.lagrangian import cost_limit_schedule, pid_init, pid_update
 from train.networks import Normaliser
-from train.ppo_config import PPOLagConfig, config_from_args, make_arg_parser, task_config
+from train.ppo_config import (PPOLagConfig, changed_env_options, config_from_args, make_arg_parser, resolve_task,
+                              task_config)
 from train.ppo_losses import compute_gae
 from train.ppo_lagrangian import main, make_train, train_behaviour
 
@@ -144,3 +145,23 @@ def test_config_cli_overrides_and_presets():
     assert gpu.num_envs >= 1024 and gpu.episode_length == 500
     with pytest.raises(SystemExit):
         main(["--help"])
+
+
+def test_env_options_from_the_command_line_reach_the_task():
+    """--env-option KEY=VALUE (JSON values, else strings) overrides the task's options; unknown keys and
+    malformed items are named in the error; config.json / manifests record the changed ones only."""
+    import envs
+    import mujoco
+
+    args = make_arg_parser().parse_args(["--task", "PointGoal1", "--out-dir", "o", "--env-option", "solver=cg",
+                                         "--env-option", "jacobian=sparse", "--env-option", "solver_iterations=50"])
+    assert args.env_options == [("solver", "cg"), ("jacobian", "sparse"), ("solver_iterations", 50)]
+    spec, env = resolve_task(args.task, dict(args.env_options))
+    assert (env.mj_model.opt.solver, env.mj_model.opt.jacobian, env.mj_model.opt.iterations) == (
+        mujoco.mjtSolver.mjSOL_CG, mujoco.mjtJacobian.mjJAC_SPARSE, 50)
+    assert changed_env_options(spec) == {**envs.CPU_SAFE_SOLVER, "solver_iterations": 50}
+    assert changed_env_options(envs.spec("PointGoal1")) == {}
+    with pytest.raises(TypeError, match=r"unknown option\(s\) \['solvr'\]"):
+        resolve_task("PointGoal1", {"solvr": "cg"})
+    with pytest.raises(SystemExit):
+        make_arg_parser().parse_args(["--task", "X", "--out-dir", "o", "--env-option", "solver"])

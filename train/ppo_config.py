@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 
 PRESETS = ("cpu", "gpu")
 
@@ -73,13 +74,42 @@ _FAMILY = {
 }
 
 
-def resolve_task(task):
-    """(TaskSpec, env) of a registered task name or a TaskSpec."""
+def resolve_task(task, env_options: dict | None = None):
+    """(TaskSpec, env) of a registered task name or a TaskSpec, its options overridden by `env_options`."""
     import envs  # noqa: PLC0415 (keeps this module importable without the env packages loaded)
 
     spec = envs.spec(task) if isinstance(task, str) else task
+    if env_options:
+        spec = envs.with_options(spec, **env_options)
     env = spec.factory(**dict(spec.options))
     return spec, env
+
+
+def changed_env_options(spec) -> dict:
+    """The options of a TaskSpec that differ from its registered task's defaults (for config.json, manifests);
+    all of them for a task that is not registered."""
+    import envs  # noqa: PLC0415
+
+    default = envs.spec(spec.name).options if spec.name in envs.names() else {}
+    return {k: v for k, v in spec.options.items() if k not in default or default[k] != v}
+
+
+def parse_env_option(item: str) -> tuple[str, object]:
+    """'KEY=VALUE' of `--env-option` -> (key, value): JSON numbers, true/false and null, else the string."""
+    key, sep, value = item.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"--env-option expects KEY=VALUE (a task option), got {item!r}")
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        return key, value
+
+
+def add_env_option_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--env-option", dest="env_options", action="append", type=parse_env_option, default=[],
+                   metavar="KEY=VALUE",
+                   help="override a task option (repeatable), e.g. --env-option solver=cg --env-option "
+                        "jacobian=sparse (envs.CPU_SAFE_SOLVER: batched CPU runs without the Cholesky deadlock)")
 
 
 def task_config(spec, preset: str = "gpu", **overrides) -> PPOLagConfig:
@@ -128,6 +158,7 @@ def make_arg_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0)")
     p.add_argument("--preset", choices=PRESETS, default="gpu",
                    help="size preset: gpu (2048 envs, 600 updates) or cpu (16 envs, 20 updates); default gpu")
+    add_env_option_argument(p)
     g = p.add_argument_group("hyperparameters (override the preset / task defaults)")
     for f in dataclasses.fields(PPOLagConfig):
         if f.name == "episode_length":
@@ -146,5 +177,5 @@ def config_from_args(args: argparse.Namespace, base: PPOLagConfig) -> PPOLagConf
     return dataclasses.replace(base, **overrides)
 
 
-__all__ = ["PRESETS", "PPOLagConfig", "config_from_args", "field_parser", "make_arg_parser", "resolve_task",
-           "task_config"]
+__all__ = ["PRESETS", "PPOLagConfig", "add_env_option_argument", "changed_env_options", "config_from_args",
+           "field_parser", "make_arg_parser", "parse_env_option", "resolve_task", "task_config"]

@@ -35,7 +35,8 @@ from flax import struct
 
 from train import networks as nets
 from train.lagrangian import PIDState, cost_limit_schedule, pid_init, pid_update
-from train.ppo_config import PPOLagConfig, config_from_args, make_arg_parser, resolve_task, task_config
+from train.ppo_config import (PPOLagConfig, changed_env_options, config_from_args, make_arg_parser, resolve_task,
+                              task_config)
 from train.ppo_losses import PPOBatch, compute_gae, ppo_lagrangian_loss
 from train.snapshots import save_snapshot
 
@@ -257,8 +258,9 @@ def train_behaviour(task, out_dir, config: PPOLagConfig | None = None, seed: int
     """Trains one behaviour agent and writes its snapshots (update 0 and every `snapshot_every` updates).
 
     Args:
-      task: registered task name (or a `TaskSpec`).
-      out_dir: directory for snapshot_<update>.npz/.json, config.json and metrics.jsonl.
+      task: registered task name (or a `TaskSpec`, e.g. `envs.with_options(spec, **envs.CPU_SAFE_SOLVER)`).
+      out_dir: directory for snapshot_<update>.npz/.json, config.json (with the task options that differ from
+        the defaults) and metrics.jsonl.
       config: hyperparameters (default: `task_config(task)`); episode_length is taken from the task.
       seed: PRNG seed; the run is a deterministic function of (task, config, seed) on one device.
     Returns:
@@ -269,8 +271,9 @@ def train_behaviour(task, out_dir, config: PPOLagConfig | None = None, seed: int
     config = dataclasses.replace(config or task_config(spec), episode_length=spec.episode_length)
     out = pathlib.Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps({"task": spec.name, "seed": seed,
-                                                 "config": dataclasses.asdict(config)}, indent=1) + "\n")
+    run = {"task": spec.name, "seed": seed, "env_options": changed_env_options(spec),
+           "config": dataclasses.asdict(config)}
+    (out / "config.json").write_text(json.dumps(run, indent=1) + "\n")
     trainer = make_trainer(env, config)
     ts = jax.jit(trainer.init)(jax.random.PRNGKey(seed))
     snap = jax.device_get(jax.jit(trainer.snapshot)(ts))
@@ -303,7 +306,7 @@ def main(argv=None) -> int:
     """CLI: `python -m train.ppo_lagrangian --task HopperVelocityV1 --out-dir runs/behaviour/hopper`."""
     parser = make_arg_parser()
     args = parser.parse_args(argv)
-    spec, _ = resolve_task(args.task)
+    spec, _ = resolve_task(args.task, dict(args.env_options))
     config = config_from_args(args, task_config(spec, args.preset))
     train_behaviour(spec, args.out_dir, config, seed=args.seed)
     return 0

@@ -39,7 +39,7 @@ from copdt_jax import dsrl_io, loops
 from eval.report import atomic_write
 from train import networks as nets
 from train.dataset_card import dataset_card, dataset_stats  # noqa: F401  (re-exported)
-from train.ppo_config import resolve_task
+from train.ppo_config import add_env_option_argument, changed_env_options, resolve_task
 from train.snapshots import list_snapshots, load_snapshot
 
 _STEP_KEYS = ("observations", "next_observations", "actions", "rewards", "costs", "terminals", "timeouts")
@@ -264,6 +264,7 @@ def record(task, snapshot_dir, out_path, seed: int = 0, episodes_per_snapshot: i
         "grid": list(grid), "max_per_bin": int(max_per_bin), "cost_max": cost_max,
         "reward_range": list(reward_range), "episodes_rolled_out": len(trajs), "trajectories_kept": len(kept),
         "transitions": int(len(data["rewards"])), "constants": consts.to_attrs(),
+        "env_options": changed_env_options(spec),
         "snapshots": [{"dir": str(p.parent), "file": p.name, "sha256": file_sha256(p)} for p in paths],
         "kept": [list(info[i]) for i in kept],
         # [reward return, cost return, length] of each kept trajectory: stats and plots without the HDF5.
@@ -309,8 +310,10 @@ def main(argv=None) -> int:
                    help="episodes per device call (snapshots are batched up to this; default 4096 on an "
                         "accelerator, 128 on the CPU)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing file")
+    add_env_option_argument(p)
     a = p.parse_args(argv)
-    record(a.task, a.snapshots, a.out, seed=a.seed, episodes_per_snapshot=a.episodes_per_snapshot,
+    task, _ = resolve_task(a.task, dict(a.env_options))
+    record(task, a.snapshots, a.out, seed=a.seed, episodes_per_snapshot=a.episodes_per_snapshot,
            noise_levels=a.noise_levels, grid=a.grid, max_per_bin=a.max_per_bin, cost_max=a.cost_max,
            max_episodes_per_call=a.max_episodes_per_call, overwrite=a.overwrite)
     return 0
