@@ -139,10 +139,8 @@ class MjxEnv(Env):
         for name, value, table in (("solver", solver, SOLVERS), ("jacobian", jacobian, JACOBIANS)):
             if value is not None and value not in table:
                 raise ValueError(f"{name} must be one of {sorted(table)} or None, got {value!r}")
-        if solver is not None:
-            mj_model.opt.solver = SOLVERS[solver]
-        if jacobian is not None:
-            mj_model.opt.jacobian = JACOBIANS[jacobian]
+            if value is not None:
+                setattr(mj_model.opt, name, table[value])  # opt.solver / opt.jacobian
         if solver_iterations is not None:
             mj_model.opt.iterations = solver_iterations
         if ls_iterations is not None:

@@ -178,6 +178,8 @@ def test_cpu_safe_solver_steps_the_batch_like_c_mujoco(name, qvel_tol, qpos_tol)
     data = mujoco.MjData(ref_model)
     for t, a in enumerate(nav.pad_actions(acts)):
         prev, state = state, step(state, a)
+        if t == 0:
+            continue
         for r in range(4):
             before, after = nav.row(prev.pipeline_state, r), nav.row(state.pipeline_state, r)
             for field in ("qpos", "qvel", "qacc_warmstart"):
@@ -185,8 +187,6 @@ def test_cpu_safe_solver_steps_the_batch_like_c_mujoco(name, qvel_tol, qpos_tol)
             for field in ("ctrl", "mocap_pos", "mocap_quat"):
                 getattr(data, field)[:] = np.asarray(getattr(after, field))
             mujoco.mj_step(ref_model, data, nstep=env.n_substeps)
-            if t == 0:
-                continue
             np.testing.assert_allclose(np.asarray(after.qvel)[robot], data.qvel[robot], atol=qvel_tol,
                                        err_msg=(t, r))
             np.testing.assert_allclose(np.asarray(after.qpos)[:robot.sum()], data.qpos[:robot.sum()],

@@ -74,15 +74,18 @@ _FAMILY = {
 }
 
 
-def resolve_task(task, env_options: dict | None = None):
-    """(TaskSpec, env) of a registered task name or a TaskSpec, its options overridden by `env_options`."""
+def task_spec(task, env_options: dict | None = None):
+    """The TaskSpec of a registered task name or a TaskSpec, its options overridden by `env_options`."""
     import envs  # noqa: PLC0415 (keeps this module importable without the env packages loaded)
 
     spec = envs.spec(task) if isinstance(task, str) else task
-    if env_options:
-        spec = envs.with_options(spec, **env_options)
-    env = spec.factory(**dict(spec.options))
-    return spec, env
+    return envs.with_options(spec, **env_options) if env_options else spec
+
+
+def resolve_task(task, env_options: dict | None = None):
+    """(TaskSpec, env) of `task_spec(task, env_options)`."""
+    spec = task_spec(task, env_options)
+    return spec, spec.factory(**dict(spec.options))
 
 
 def changed_env_options(spec) -> dict:
@@ -115,7 +118,7 @@ def add_env_option_argument(p: argparse.ArgumentParser) -> None:
 def task_config(spec, preset: str = "gpu", **overrides) -> PPOLagConfig:
     """Defaults for a task (TaskSpec or name): preset sizes + the task family's DSRL-like settings."""
     if isinstance(spec, str):
-        spec, _ = resolve_task(spec)
+        spec = task_spec(spec)
     if preset not in PRESETS:
         raise ValueError(f"preset must be one of {PRESETS}, got {preset!r}")
     group = spec.env_group
@@ -178,4 +181,4 @@ def config_from_args(args: argparse.Namespace, base: PPOLagConfig) -> PPOLagConf
 
 
 __all__ = ["PRESETS", "PPOLagConfig", "add_env_option_argument", "changed_env_options", "config_from_args",
-           "field_parser", "make_arg_parser", "parse_env_option", "resolve_task", "task_config"]
+           "field_parser", "make_arg_parser", "parse_env_option", "resolve_task", "task_config", "task_spec"]
