@@ -21,7 +21,7 @@ import sys
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
 from train.dataset_card import dataset_stats  # noqa: E402
-from train.ppo_config import add_env_option_argument, field_parser, task_config, task_spec  # noqa: E402
+from train.ppo_config import add_env_option_argument, field_parser, task_config, task_spec_or_exit  # noqa: E402
 from train.ppo_lagrangian import train_behaviour  # noqa: E402
 from train.record import parse_floats, record  # noqa: E402
 from train.snapshots import list_snapshots  # noqa: E402
@@ -63,7 +63,7 @@ def main(argv=None) -> int:
             p.error(f"--ppo expects FIELD=VALUE with a PPOLagConfig field, got {item!r}: {e}")
     summary = {}
     for name in [t for t in a.tasks.split(",") if t]:
-        task = task_spec(name, dict(a.env_options))
+        task = task_spec_or_exit(p, name, a.env_options)
         runs = [pathlib.Path(a.runs) / task.name / f"seed{seed}" for seed in a.seeds]
         if not a.skip_train:
             for seed, snaps in zip(a.seeds, runs):

@@ -165,3 +165,6 @@ def test_env_options_from_the_command_line_reach_the_task():
         resolve_task("PointGoal1", {"solvr": "cg"})
     with pytest.raises(SystemExit):
         make_arg_parser().parse_args(["--task", "X", "--out-dir", "o", "--env-option", "solver"])
+    with pytest.raises(SystemExit) as e:  # the command line names the bad option instead of a traceback
+        main(["--task", "PointGoal1", "--out-dir", "o", "--env-option", "solvr=cg"])
+    assert e.value.code == 2

@@ -108,6 +108,14 @@ def parse_env_option(item: str) -> tuple[str, object]:
         return key, value
 
 
+def task_spec_or_exit(p: argparse.ArgumentParser, task: str, env_options) -> object:
+    """`task_spec` for a command line: an unknown task or option ends in `p.error` naming it."""
+    try:
+        return task_spec(task, dict(env_options))
+    except (KeyError, TypeError) as e:
+        p.error(f"--task {task!r} / --env-option: {e.args[0] if e.args else e}")
+
+
 def add_env_option_argument(p: argparse.ArgumentParser) -> None:
     p.add_argument("--env-option", dest="env_options", action="append", type=parse_env_option, default=[],
                    metavar="KEY=VALUE",
@@ -181,4 +189,5 @@ def config_from_args(args: argparse.Namespace, base: PPOLagConfig) -> PPOLagConf
 
 
 __all__ = ["PRESETS", "PPOLagConfig", "add_env_option_argument", "changed_env_options", "config_from_args",
-           "field_parser", "make_arg_parser", "parse_env_option", "resolve_task", "task_config", "task_spec"]
+           "field_parser", "make_arg_parser", "parse_env_option", "resolve_task", "task_config", "task_spec",
+           "task_spec_or_exit"]

@@ -36,7 +36,7 @@ from flax import struct
 from train import networks as nets
 from train.lagrangian import PIDState, cost_limit_schedule, pid_init, pid_update
 from train.ppo_config import (PPOLagConfig, changed_env_options, config_from_args, make_arg_parser, resolve_task,
-                              task_config, task_spec)
+                              task_config, task_spec_or_exit)
 from train.ppo_losses import PPOBatch, compute_gae, ppo_lagrangian_loss
 from train.snapshots import save_snapshot
 
@@ -306,7 +306,7 @@ def main(argv=None) -> int:
     """CLI: `python -m train.ppo_lagrangian --task HopperVelocityV1 --out-dir runs/behaviour/hopper`."""
     parser = make_arg_parser()
     args = parser.parse_args(argv)
-    spec = task_spec(args.task, dict(args.env_options))
+    spec = task_spec_or_exit(parser, args.task, args.env_options)
     config = config_from_args(args, task_config(spec, args.preset))
     train_behaviour(spec, args.out_dir, config, seed=args.seed)
     return 0

@@ -39,7 +39,7 @@ from copdt_jax import dsrl_io, loops
 from eval.report import atomic_write
 from train import networks as nets
 from train.dataset_card import dataset_card, dataset_stats  # noqa: F401  (re-exported)
-from train.ppo_config import add_env_option_argument, changed_env_options, resolve_task, task_spec
+from train.ppo_config import add_env_option_argument, changed_env_options, resolve_task, task_spec_or_exit
 from train.snapshots import list_snapshots, load_snapshot
 
 _STEP_KEYS = ("observations", "next_observations", "actions", "rewards", "costs", "terminals", "timeouts")
@@ -312,7 +312,7 @@ def main(argv=None) -> int:
     p.add_argument("--overwrite", action="store_true", help="replace an existing file")
     add_env_option_argument(p)
     a = p.parse_args(argv)
-    task = task_spec(a.task, dict(a.env_options))
+    task = task_spec_or_exit(p, a.task, a.env_options)
     record(task, a.snapshots, a.out, seed=a.seed, episodes_per_snapshot=a.episodes_per_snapshot,
            noise_levels=a.noise_levels, grid=a.grid, max_per_bin=a.max_per_bin, cost_max=a.cost_max,
            max_episodes_per_call=a.max_episodes_per_call, overwrite=a.overwrite)
