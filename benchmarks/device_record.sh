@@ -5,7 +5,8 @@
 # Each task runs in its own process: benchmarks/record_all.py --skip-record trains it (PPO-Lagrangian, gpu
 # preset; PPO_ARGS overrides for every task, e.g. PPO_ARGS="--ppo num_updates=300 --ppo snapshot_every=10",
 # and `TASK@FIELD=VALUE+FIELD=VALUE` overrides for one task, applied after PPO_ARGS) and is stopped at
-# TIME_LIMIT seconds if still running; then record_all.py --skip-train records the snapshots it wrote
+# TIME_LIMIT seconds if still running (it stops itself with a checkpoint ~90 s before; RESUME=1 makes a
+# later call continue the runs it finds in runs/behaviour/); then record_all.py --skip-train records the snapshots it wrote
 # (recording options in REC_ARGS, e.g. REC_ARGS="--episodes-per-snapshot 10 --no-plot"). At DEADLINE seconds
 # after the start, whatever still runs is stopped and everything is packed, so that the device call returns
 # within its limit.
@@ -32,7 +33,10 @@ for arg in "$@"; do
     t0=$(date +%s)
     # Training under TIME_LIMIT (a cut-off run keeps the snapshots it has written), then the recording.
     # shellcheck disable=SC2086  # PPO_ARGS / REC_ARGS are word lists
+    # --time-limit stops cleanly with a checkpoint ~90 s before TIME_LIMIT (start-up + the last chunk);
+    # timeout is the backstop. RESUME=1 continues runs carried in runs/behaviour/ from an earlier call.
     timeout "$TIME_LIMIT" python benchmarks/record_all.py --tasks "$t" --runs runs/behaviour --skip-record \
+      --time-limit "$(( TIME_LIMIT > 180 ? TIME_LIMIT - 90 : TIME_LIMIT / 2 ))" ${RESUME:+--resume} \
       ${PPO_ARGS:-} "${task_args[@]}"
     echo "[$t] training exit status $? after $(( $(date +%s) - t0 )) s (124: cut off at TIME_LIMIT)"
     # shellcheck disable=SC2086

@@ -4,6 +4,8 @@
         --runs runs/behaviour --seeds 0 1         # train (GPU preset, one agent per seed) + record + cards
     python benchmarks/record_all.py --tasks HopperVelocityV1 --out data/ --runs runs/behaviour --skip-train
                                                  # regenerate the datasets from the kept snapshots
+    python benchmarks/record_all.py --tasks HopperVelocityV1 --skip-record --time-limit 400   # train 400 s,
+    python benchmarks/record_all.py --tasks HopperVelocityV1 --skip-record --resume           # then go on
 
 Each task: `train.ppo_lagrangian.train_behaviour` writes snapshots to <runs>/<task>/seed<seed>/ for every
 seed of --seeds, then `train.record.record` pools the snapshots of all those runs (as DSRL pooled its runs)
@@ -20,8 +22,10 @@ import sys
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
+from copdt_jax.checkpoint import CheckpointError  # noqa: E402
 from train.dataset_card import dataset_stats  # noqa: E402
-from train.ppo_config import add_env_option_argument, field_parser, task_config, task_spec_or_exit  # noqa: E402
+from train.ppo_config import (add_env_option_argument, add_resume_arguments, field_parser, task_config,  # noqa: E402
+                              task_spec_or_exit)
 from train.ppo_lagrangian import train_behaviour  # noqa: E402
 from train.record import parse_floats, record  # noqa: E402
 from train.snapshots import list_snapshots  # noqa: E402
@@ -49,6 +53,7 @@ def main(argv=None) -> int:
     p.add_argument("--ppo", action="append", default=[], metavar="FIELD=VALUE",
                    help="override a PPOLagConfig field of the preset, e.g. --ppo num_updates=300 (repeatable)")
     add_env_option_argument(p)
+    add_resume_arguments(p)
     a = p.parse_args(argv)
     if a.skip_train and a.skip_record:
         p.error("--skip-train and --skip-record together leave nothing to do")
@@ -67,7 +72,11 @@ def main(argv=None) -> int:
         runs = [pathlib.Path(a.runs) / task.name / f"seed{seed}" for seed in a.seeds]
         if not a.skip_train:
             for seed, snaps in zip(a.seeds, runs):
-                train_behaviour(task, snaps, task_config(task, a.preset, **overrides), seed=seed)
+                try:
+                    train_behaviour(task, snaps, task_config(task, a.preset, **overrides), seed=seed,
+                                    resume=a.resume, until_update=a.until_update, time_limit_s=a.time_limit)
+                except (FileExistsError, CheckpointError) as e:
+                    p.error(str(e))
         else:  # regeneration after a cut-off training: the runs that got as far as a snapshot
             missing = [r for r in runs if not list_snapshots(r)]
             if missing and len(missing) < len(runs):

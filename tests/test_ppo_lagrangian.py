@@ -168,3 +168,52 @@ def test_env_options_from_the_command_line_reach_the_task():
     with pytest.raises(SystemExit) as e:  # the command line names the bad option instead of a traceback
         main(["--task", "PointGoal1", "--out-dir", "o", "--env-option", "solvr=cg"])
     assert e.value.code == 2
+
+
+def _run_files(directory):
+    """{name: bytes} of a run's snapshot files, and its metrics rows without the timings."""
+    files = {f.name: f.read_bytes() for f in sorted(directory.glob("snapshot_*"))}
+    rows = [{k: v for k, v in json.loads(line).items() if k not in ("seconds", "steps_per_second")}
+            for line in (directory / "metrics.jsonl").read_text().splitlines()]
+    return files, rows
+
+
+def test_a_stopped_and_resumed_run_writes_the_files_of_an_uninterrupted_one(tmp_path):
+    """until_update stops with a checkpoint of the whole TrainState (networks, Adam moments, normaliser, PID,
+    envs, key); resume=True goes on from it. The snapshots come out bit for bit those of one straight run."""
+    from copdt_jax.checkpoint import CheckpointError
+
+    cfg = dataclasses.replace(TOY, num_updates=6, snapshot_every=2)
+    _, straight_params, straight_hist = train_behaviour(toy_spec(), tmp_path / "a", cfg, seed=1, verbose=False)
+    _, _, first = train_behaviour(toy_spec(), tmp_path / "b", cfg, seed=1, verbose=False, until_update=2)
+    assert [h["update"] for h in first] == [2]
+    _, _, timed = train_behaviour(toy_spec(), tmp_path / "c", cfg, seed=1, verbose=False, time_limit_s=0.0)
+    assert [h["update"] for h in timed] == [2]  # stops after the first chunk past the limit
+    assert [f.name for f in snapshots.list_snapshots(tmp_path / "b")] == ["snapshot_0000000.npz",
+                                                                          "snapshot_0000002.npz"]
+    _, params, hist = train_behaviour(toy_spec(), tmp_path / "b", cfg, seed=1, verbose=False, resume=True)
+    assert [h["update"] for h in hist] == [2, 4, 6]
+    assert _run_files(tmp_path / "b") == _run_files(tmp_path / "a")
+    assert all(jax.tree.leaves(jax.tree.map(np.array_equal, params, straight_params)))
+    assert [h["chunk/episode_reward"] for h in hist] == [h["chunk/episode_reward"] for h in straight_hist]
+    # a finished run resumes to nothing new
+    _, again, hist = train_behaviour(toy_spec(), tmp_path / "b", cfg, seed=1, verbose=False, resume=True)
+    assert [h["update"] for h in hist] == [2, 4, 6]
+    assert all(jax.tree.leaves(jax.tree.map(np.array_equal, again, straight_params)))
+    # nothing written is overwritten: a second run into the directory, or a resume with other settings, fails
+    with pytest.raises(FileExistsError, match="--resume"):
+        train_behaviour(toy_spec(), tmp_path / "b", cfg, seed=1, verbose=False)
+    with pytest.raises(CheckpointError, match="learning_rate"):
+        train_behaviour(toy_spec(), tmp_path / "b", dataclasses.replace(cfg, learning_rate=1e-2), seed=1,
+                        verbose=False, resume=True)
+    with pytest.raises(CheckpointError, match="seed"):
+        train_behaviour(toy_spec(), tmp_path / "b", cfg, seed=2, verbose=False, resume=True)
+    with pytest.raises(SystemExit) as e:  # the command line says so in a usage error
+        main(["--task", "PointCircle1", "--out-dir", str(tmp_path / "b"), "--preset", "cpu"])
+    assert e.value.code == 2
+    assert _run_files(tmp_path / "b") == _run_files(tmp_path / "a")
+    # snapshots without a checkpoint (a run from before checkpoints) cannot be resumed
+    import shutil
+    shutil.rmtree(tmp_path / "b" / "checkpoint")
+    with pytest.raises(CheckpointError, match="no checkpoint"):
+        train_behaviour(toy_spec(), tmp_path / "b", cfg, seed=1, verbose=False, resume=True)

@@ -170,6 +170,7 @@ def make_arg_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", choices=PRESETS, default="gpu",
                    help="size preset: gpu (2048 envs, 600 updates) or cpu (16 envs, 20 updates); default gpu")
     add_env_option_argument(p)
+    add_resume_arguments(p)
     g = p.add_argument_group("hyperparameters (override the preset / task defaults)")
     for f in dataclasses.fields(PPOLagConfig):
         if f.name == "episode_length":
@@ -182,12 +183,23 @@ def make_arg_parser() -> argparse.ArgumentParser:
     return p
 
 
+def add_resume_arguments(p: argparse.ArgumentParser) -> None:
+    """--resume / --until-update / --time-limit of a behaviour training run (`train_behaviour`)."""
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run in the output directory from its checkpoint/ (same task, seed, options "
+                        "and hyperparameters); without it the directory must be empty or absent")
+    p.add_argument("--until-update", type=int, default=None, metavar="N",
+                   help="stop with a checkpoint once N updates are done (continue later with --resume)")
+    p.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
+                   help="stop with a checkpoint after the first chunk that ends past SECONDS of training")
+
+
 def config_from_args(args: argparse.Namespace, base: PPOLagConfig) -> PPOLagConfig:
     overrides = {f.name: getattr(args, f.name) for f in dataclasses.fields(PPOLagConfig)
                  if getattr(args, f.name, None) is not None}
     return dataclasses.replace(base, **overrides)
 
 
-__all__ = ["PRESETS", "PPOLagConfig", "add_env_option_argument", "changed_env_options", "config_from_args",
+__all__ = ["PRESETS", "PPOLagConfig", "add_env_option_argument", "add_resume_arguments", "changed_env_options", "config_from_args",
            "field_parser", "make_arg_parser", "parse_env_option", "resolve_task", "task_config", "task_spec",
            "task_spec_or_exit"]

@@ -33,12 +33,16 @@ from brax.envs.base import Env, State, Wrapper
 from brax.envs.wrappers import training as brax_training
 from flax import struct
 
+from copdt_jax.checkpoint import Checkpointer, CheckpointError
+from eval.report import atomic_write
+
 from train import networks as nets
 from train.lagrangian import PIDState, cost_limit_schedule, pid_init, pid_update
 from train.ppo_config import (PPOLagConfig, changed_env_options, config_from_args, make_arg_parser, resolve_task,
                               task_config, task_spec_or_exit)
 from train.ppo_losses import PPOBatch, compute_gae, ppo_lagrangian_loss
-from train.snapshots import save_snapshot
+from train.pipeline import check_run_dir
+from train.snapshots import list_snapshots, save_snapshot
 
 
 class NextObsWrapper(Wrapper):
@@ -254,15 +258,45 @@ def snapshot_meta(task_name: str, env: Env, config: PPOLagConfig, seed: int, sta
             "config": dataclasses.asdict(config)}
 
 
-def train_behaviour(task, out_dir, config: PPOLagConfig | None = None, seed: int = 0, verbose: bool = True):
+def _resume_state(out: pathlib.Path, ck: Checkpointer, run: dict, ts: TrainState) -> TrainState:
+    """The checkpointed TrainState of the run in `out` (CheckpointError if it belongs to another run)."""
+    saved_run = json.loads((out / "config.json").read_text()) if (out / "config.json").exists() else None
+    as_json = lambda x: json.loads(json.dumps(x))  # tuples -> lists, as stored
+    if saved_run is not None and saved_run != as_json(run):
+        keys = sorted(k for k in set(saved_run) | set(run) if saved_run.get(k) != as_json(run).get(k))
+        fields = [f for f in sorted(set(saved_run.get("config", {})) | set(run["config"]))
+                  if saved_run.get("config", {}).get(f) != as_json(run["config"]).get(f)]
+        raise CheckpointError(f"{out / 'config.json'} was written for another run: {', '.join(keys)} differ"
+                              + (f" (config fields {', '.join(fields)})" if fields else "")
+                              + "; resume with the same task, seed, task options and hyperparameters")
+    ts, _ = ck.restore(ts)
+    return ts
+
+
+def _kept_metrics(out: pathlib.Path, update: int) -> list[dict]:
+    """metrics.jsonl rows up to `update` (a resumed run drops the rows of chunks it will redo)."""
+    path = out / "metrics.jsonl"
+    if not path.exists():
+        return []
+    return [row for row in map(json.loads, path.read_text().splitlines()) if row["update"] <= update]
+
+
+def train_behaviour(task, out_dir, config: PPOLagConfig | None = None, seed: int = 0, verbose: bool = True, *,
+                    resume: bool = False, until_update: int | None = None, time_limit_s: float | None = None):
     """Trains one behaviour agent and writes its snapshots (update 0 and every `snapshot_every` updates).
 
     Args:
       task: registered task name (or a `TaskSpec`, e.g. `envs.with_options(spec, **envs.CPU_SAFE_SOLVER)`).
       out_dir: directory for snapshot_<update>.npz/.json, config.json (with the task options that differ from
-        the defaults) and metrics.jsonl.
+        the defaults), metrics.jsonl and checkpoint/ (the full training state after the last chunk: networks,
+        optimiser, normaliser, multiplier, envs and key; orbax, replaced atomically). It must be empty or
+        absent unless `resume`.
       config: hyperparameters (default: `task_config(task)`); episode_length is taken from the task.
       seed: PRNG seed; the run is a deterministic function of (task, config, seed) on one device.
+      resume: continue the run in `out_dir` from its checkpoint (CheckpointError if that run had another task,
+        seed, task options or config); a resumed run writes the same snapshots as one that never stopped.
+      until_update: stop (with a checkpoint) once this many updates are done; resume later.
+      time_limit_s: stop (with a checkpoint) after the first chunk that ends past this many seconds.
     Returns:
       (make_policy, params, metrics): `make_policy = make_inference_fn(networks)`, params the last snapshot's
       arrays ({"actor", "obs_norm"}), metrics a list of per-chunk dicts (means over the chunk).
@@ -270,18 +304,34 @@ def train_behaviour(task, out_dir, config: PPOLagConfig | None = None, seed: int
     spec, env = resolve_task(task)
     config = dataclasses.replace(config or task_config(spec), episode_length=spec.episode_length)
     out = pathlib.Path(out_dir)
+    check_run_dir(out, resume)
     out.mkdir(parents=True, exist_ok=True)
     run = {"task": spec.name, "seed": seed, "env_options": changed_env_options(spec),
            "config": dataclasses.asdict(config)}
-    (out / "config.json").write_text(json.dumps(run, indent=1) + "\n")
     trainer = make_trainer(env, config)
     ts = jax.jit(trainer.init)(jax.random.PRNGKey(seed))
+    ck = Checkpointer(out / "checkpoint", max_to_keep=1)
+    history = []
+    if resume and ck.latest_step() is not None:
+        ts = _resume_state(out, ck, run, ts)
+        history = _kept_metrics(out, int(ts.update))
+        if verbose:
+            print(f"[{spec.name}] resuming {out} at update {int(ts.update)}", flush=True)
+    elif resume and any(u > 0 for u in map(_snapshot_update, list_snapshots(out))):
+        raise CheckpointError(f"{out} holds snapshots past update 0 but no checkpoint/ to resume from "
+                              "(a run from before checkpoints were kept?); train into another directory")
+    atomic_write(str(out / "config.json"), json.dumps(run, indent=1) + "\n")
     snap = jax.device_get(jax.jit(trainer.snapshot)(ts))
-    save_snapshot(out, snap["arrays"], snapshot_meta(spec.name, env, config, seed, snap["stats"]))
+    if int(ts.update) == 0:
+        save_snapshot(out, snap["arrays"], snapshot_meta(spec.name, env, config, seed, snap["stats"]))
     chunk = jax.jit(trainer.chunk, donate_argnums=0)
-    history, steps_per_chunk = [], config.snapshot_every * config.num_envs * config.unroll_length
-    with open(out / "metrics.jsonl", "w") as log:
-        for c in range(config.num_updates // config.snapshot_every):
+    steps_per_chunk = config.snapshot_every * config.num_envs * config.unroll_length
+    last = config.num_updates if until_update is None else min(int(until_update), config.num_updates)
+    t_start = time.perf_counter()
+    # the kept rows replace the file atomically; each chunk's row is then appended as it finishes
+    atomic_write(str(out / "metrics.jsonl"), "".join(json.dumps(row) + "\n" for row in history))
+    with open(out / "metrics.jsonl", "a") as log:
+        for c in range(int(ts.update) // config.snapshot_every, last // config.snapshot_every):
             t0 = time.perf_counter()
             ts, (metrics, snap) = chunk(ts)
             metrics, snap = jax.device_get((metrics, snap))
@@ -293,13 +343,24 @@ def train_behaviour(task, out_dir, config: PPOLagConfig | None = None, seed: int
             history.append(row)
             log.write(json.dumps(row) + "\n")
             log.flush()
+            ck.save(row["update"], ts, run)  # after the row: a resumed run redoes any chunk it lacks
             if verbose:
                 print(f"[{spec.name}] update {row['update']}/{config.num_updates} "
                       f"steps {row['update'] * config.num_envs * config.unroll_length} "
                       f"sps {row['steps_per_second']:.0f} ep_reward {row['chunk/episode_reward']:.1f} "
                       f"ep_cost {row['chunk/episode_cost']:.1f} (n={row['chunk/episode_count']:.0f}) "
                       f"limit {row['chunk/cost_limit']:.1f} lambda {row['chunk/lagrangian']:.3f}", flush=True)
+            if time_limit_s is not None and time.perf_counter() - t_start >= time_limit_s:
+                if verbose:
+                    print(f"[{spec.name}] time limit {time_limit_s:g} s reached at update {row['update']}; "
+                          f"continue with --resume", flush=True)
+                break
+    ck.close()
     return nets.make_inference_fn(trainer.networks, config.obs_clip), snap["arrays"], history
+
+
+def _snapshot_update(path: pathlib.Path) -> int:
+    return int(path.stem.rsplit("_", 1)[1])
 
 
 def main(argv=None) -> int:
@@ -308,7 +369,11 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     spec = task_spec_or_exit(parser, args.task, args.env_options)
     config = config_from_args(args, task_config(spec, args.preset))
-    train_behaviour(spec, args.out_dir, config, seed=args.seed)
+    try:
+        train_behaviour(spec, args.out_dir, config, seed=args.seed, resume=args.resume,
+                        until_update=args.until_update, time_limit_s=args.time_limit)
+    except (FileExistsError, CheckpointError) as e:
+        parser.error(str(e))
     return 0
 
 
