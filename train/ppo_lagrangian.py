@@ -261,11 +261,11 @@ def snapshot_meta(task_name: str, env: Env, config: PPOLagConfig, seed: int, sta
 def _resume_state(out: pathlib.Path, ck: Checkpointer, run: dict, ts: TrainState) -> TrainState:
     """The checkpointed TrainState of the run in `out` (CheckpointError if it belongs to another run)."""
     saved_run = json.loads((out / "config.json").read_text()) if (out / "config.json").exists() else None
-    as_json = lambda x: json.loads(json.dumps(x))  # tuples -> lists, as stored
-    if saved_run is not None and saved_run != as_json(run):
-        keys = sorted(k for k in set(saved_run) | set(run) if saved_run.get(k) != as_json(run).get(k))
-        fields = [f for f in sorted(set(saved_run.get("config", {})) | set(run["config"]))
-                  if saved_run.get("config", {}).get(f) != as_json(run["config"]).get(f)]
+    run = json.loads(json.dumps(run))  # tuples -> lists, as stored
+    if saved_run is not None and saved_run != run:
+        keys = sorted(k for k in set(saved_run) | set(run) if saved_run.get(k) != run.get(k))
+        saved_cfg = saved_run.get("config", {})
+        fields = [f for f in sorted(set(saved_cfg) | set(run["config"])) if saved_cfg.get(f) != run["config"].get(f)]
         raise CheckpointError(f"{out / 'config.json'} was written for another run: {', '.join(keys)} differ"
                               + (f" (config fields {', '.join(fields)})" if fields else "")
                               + "; resume with the same task, seed, task options and hyperparameters")
@@ -317,7 +317,7 @@ def train_behaviour(task, out_dir, config: PPOLagConfig | None = None, seed: int
         history = _kept_metrics(out, int(ts.update))
         if verbose:
             print(f"[{spec.name}] resuming {out} at update {int(ts.update)}", flush=True)
-    elif resume and any(u > 0 for u in map(_snapshot_update, list_snapshots(out))):
+    elif resume and len(list_snapshots(out)) > 1:  # snapshots past update 0
         raise CheckpointError(f"{out} holds snapshots past update 0 but no checkpoint/ to resume from "
                               "(a run from before checkpoints were kept?); train into another directory")
     atomic_write(str(out / "config.json"), json.dumps(run, indent=1) + "\n")
@@ -357,10 +357,6 @@ def train_behaviour(task, out_dir, config: PPOLagConfig | None = None, seed: int
                 break
     ck.close()
     return nets.make_inference_fn(trainer.networks, config.obs_clip), snap["arrays"], history
-
-
-def _snapshot_update(path: pathlib.Path) -> int:
-    return int(path.stem.rsplit("_", 1)[1])
 
 
 def main(argv=None) -> int:
