@@ -3,6 +3,9 @@
 A checkpoint directory holds numbered steps (`<dir>/<step>/`), each with the state pytree and a JSON `meta`
 record (configuration, task layout, stage). Orbax writes a step to a temporary folder and renames it when
 complete, so a run killed mid-save leaves the previous steps intact; `latest_step` only sees finished ones.
+
+Orbax refuses zero-size arrays (MJX states have some, e.g. `act` of a model without stateful actuators), so
+each is stored as a 0-d stand-in of its dtype and rebuilt, empty, from the restore target's shape.
 """
 
 from __future__ import annotations
@@ -11,6 +14,8 @@ import os
 from typing import Any
 
 import jax
+import jax.numpy as jnp
+import numpy as np
 import orbax.checkpoint as ocp
 
 
@@ -33,6 +38,7 @@ class Checkpointer:
         return self._manager.latest_step()
 
     def save(self, step: int, state: Any, meta: dict) -> None:
+        state = jax.tree.map(lambda x: jnp.zeros((), x.dtype) if _is_empty(x) else x, state)
         self._manager.save(int(step), args=ocp.args.Composite(
             state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)))
         self._manager.wait_until_finished()
@@ -44,7 +50,9 @@ class Checkpointer:
     def restore(self, target: Any, step: int | None = None) -> tuple[Any, dict]:
         """Restores the state into the structure (and shapes/dtypes) of `target`."""
         step = self._resolve(step)
-        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, target)
+        abstract = jax.tree.map(
+            lambda x: jax.ShapeDtypeStruct((), x.dtype) if _is_empty(x) else ocp.utils.to_shape_dtype_struct(x),
+            target)
         try:
             out = self._manager.restore(step, args=ocp.args.Composite(
                 state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()))
@@ -52,7 +60,8 @@ class Checkpointer:
             raise CheckpointError(
                 f"checkpoint {self.directory}/{step} does not match the expected state "
                 f"(another configuration or task set?): {e}") from e
-        return out["state"], out["meta"]
+        state = jax.tree.map(lambda x, t: jnp.zeros(t.shape, t.dtype) if _is_empty(t) else x, out["state"], target)
+        return state, out["meta"]
 
     def _resolve(self, step: int | None) -> int:
         if step is None:
@@ -63,3 +72,7 @@ class Checkpointer:
 
     def close(self) -> None:
         self._manager.close()
+
+
+def _is_empty(x: Any) -> bool:
+    return int(np.prod(np.shape(x))) == 0 and np.ndim(x) > 0

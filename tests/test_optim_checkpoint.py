@@ -1,5 +1,6 @@
 """Update machinery (non-finite skip, warmup, scan == repeated single updates) and checkpoint round trips."""
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -64,6 +65,15 @@ def test_checkpoint_save_restore_identical(tmp_path):
     for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(restored)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert config_lib.from_dict(restored_meta["config"]) == config_lib.small()
+
+
+def test_checkpoint_keeps_zero_size_leaves(tmp_path):
+    """MJX states hold empty arrays (e.g. `act` with no stateful actuators), which orbax cannot save alone."""
+    state = {"act": jnp.zeros((64, 0)), "ids": jnp.zeros((0,), jnp.int32), "q": jnp.arange(3.0)}
+    Checkpointer(tmp_path / "ck").save(2, state, {})
+    restored, _ = Checkpointer(tmp_path / "ck").restore(jax.tree.map(jnp.zeros_like, state))
+    chex.assert_trees_all_equal_shapes_and_dtypes(restored, state)
+    np.testing.assert_array_equal(restored["q"], state["q"])
 
 
 def test_checkpoint_errors(tmp_path):
