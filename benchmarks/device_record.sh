@@ -12,7 +12,7 @@
 # within its limit.
 # Back in $OUT (at most 8 files): records.tar.gz (or records.tar.gz.part-aa, -ab, ... of 15 MiB each;
 # `cat records.tar.gz.part-* | tar xz`) with every task's snapshots, metrics, dataset card, manifest and
-# stats (no HDF5: the datasets regenerate from the snapshots with
+# stats, the checkpoint/ of any run cut off before its last update (no HDF5: the datasets regenerate from the snapshots with
 # `python benchmarks/record_all.py --tasks T --skip-train`), and logs.tar.gz with one log per task.
 set -u
 OUT=${OUT:-.}
@@ -62,6 +62,18 @@ done
 sleep 2
 nvidia-smi --query-gpu=name,memory.used --format=csv 2>/dev/null
 tar czf "$OUT/logs.tar.gz" logs
+# A finished run's checkpoint/ (tens of MB at 1,024 envs) is of no further use; an unfinished one's comes
+# back so that a later call can carry it and continue with RESUME=1.
+python - <<'PY'
+import json, pathlib, shutil
+for ck in pathlib.Path("runs/behaviour").glob("*/*/checkpoint"):
+    rows = [json.loads(l) for l in (ck.parent / "metrics.jsonl").read_text().splitlines() if l.strip()]
+    done = json.loads((ck.parent / "config.json").read_text())["config"]["num_updates"]
+    if rows and rows[-1]["update"] >= done:
+        shutil.rmtree(ck)
+    else:
+        print(f"keeping {ck} (update {rows[-1]['update'] if rows else 0} of {done})")
+PY
 tar czf /tmp/records.tar.gz --exclude='*.hdf5' runs/behaviour data/gpu 2>/dev/null
 if (( $(stat -c %s /tmp/records.tar.gz) > 15 * 1024 * 1024 )); then
   split -b 15M /tmp/records.tar.gz "$OUT/records.tar.gz.part-"
