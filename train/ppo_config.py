@@ -15,7 +15,8 @@ class PPOLagConfig:
 
     Sizes: one update collects num_envs * unroll_length env steps and runs update_epochs passes of
     num_minibatches minibatches over them. Snapshots every `snapshot_every` updates (must divide num_updates).
-    Cost limit: cost_limit_start -> cost_limit_end, linear over [schedule_start, schedule_end] x num_updates.
+    Cost limit: cost_limit_start -> cost_limit_end, linear over [schedule_start, schedule_end] x num_updates;
+    falling (reckless -> cautious, DSRL's HalfCheetah 250 -> 10) or rising (DSRL's Ant 20 -> 300).
     PID gains as DSRL (Kp 0.05, Ki 0.005, Kd 0.1); lagrangian_max None = no cap.
     reward_scale / cost_scale multiply r / c for the critics only (advantages are standardised anyway).
     stagger_resets: start envs at random points of their first episode (that episode is not counted), so
