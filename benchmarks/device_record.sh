@@ -66,13 +66,13 @@ tar czf "$OUT/logs.tar.gz" logs
 # back so that a later call can carry it and continue with RESUME=1.
 python - <<'PY'
 import json, pathlib, shutil
+from train.snapshots import snapshot_name
 for ck in pathlib.Path("runs/behaviour").glob("*/*/checkpoint"):
-    rows = [json.loads(l) for l in (ck.parent / "metrics.jsonl").read_text().splitlines() if l.strip()]
-    done = json.loads((ck.parent / "config.json").read_text())["config"]["num_updates"]
-    if rows and rows[-1]["update"] >= done:
+    total = json.loads((ck.parent / "config.json").read_text())["config"]["num_updates"]
+    if (ck.parent / f"{snapshot_name(total)}.npz").exists():  # the last update's snapshot: finished
         shutil.rmtree(ck)
     else:
-        print(f"keeping {ck} (update {rows[-1]['update'] if rows else 0} of {done})")
+        print(f"keeping {ck} (run not finished: {total} updates planned)")
 PY
 tar czf /tmp/records.tar.gz --exclude='*.hdf5' runs/behaviour data/gpu 2>/dev/null
 if (( $(stat -c %s /tmp/records.tar.gz) > 15 * 1024 * 1024 )); then
