@@ -20,6 +20,10 @@ TIME_LIMIT=${TIME_LIMIT:-480}
 DEADLINE=${DEADLINE:-570}
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
 start=$(date +%s)
+# Fail in seconds, not after the first compiled chunk, when a package is missing (behaviour training
+# checkpoints with orbax; the GPU image provides it, the carried wheels provide MuJoCo, MJX and brax).
+python -c "import orbax.checkpoint, mujoco.mjx, brax, flax, optax, h5py" || {
+  echo "device_record.sh: a required package is missing on this machine (see the import error above)"; exit 2; }
 mkdir -p logs
 pids=()
 for arg in "$@"; do
