@@ -135,6 +135,25 @@ def test_make_train_is_pure_and_jittable():
     assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(metrics))
 
 
+def test_termination_penalty_reaches_the_reward_critic_only_at_terminations():
+    """The penalty shapes the reward critic's targets at terminations (falls), never the episode returns;
+    on a task that never terminates it changes nothing at all."""
+    cfg = dataclasses.replace(TOY, num_updates=2, snapshot_every=2)
+    shaped = dataclasses.replace(cfg, termination_penalty=5.0)
+    run = lambda spec, c: jax.jit(make_train(spec.factory(**dict(spec.options)), c))(jax.random.PRNGKey(4))
+    falls = toy_spec(terminate_above=0.6)
+    _, m0, _ = run(falls, cfg)
+    _, m1, _ = run(falls, shaped)
+    # the first update's roll-out comes from the same parameters: identical (true) episode statistics
+    for k in ("episode/reward", "episode/cost", "episode/count", "rollout/reward_per_step"):
+        assert float(m0[k][0, 0]) == float(m1[k][0, 0]), k
+    assert float(m0["episode/count"][0, 0]) > 0
+    assert float(m1["loss/value_reward"][0, 0]) > float(m0["loss/value_reward"][0, 0]) + 1e-3
+    never = toy_spec()
+    (_, a, _), (_, b, _) = run(never, cfg), run(never, shaped)
+    assert all(jax.tree.leaves(jax.tree.map(lambda x, y: bool(jnp.array_equal(x, y)), a, b)))
+
+
 def test_config_cli_overrides_and_presets():
     args = make_arg_parser().parse_args(["--task", "X", "--out-dir", "o", "--num-envs", "64",
                                          "--hidden-sizes", "8,8", "--stagger-resets", "false"])
@@ -212,6 +231,14 @@ def test_a_stopped_and_resumed_run_writes_the_files_of_an_uninterrupted_one(tmp_
         main(["--task", "PointCircle1", "--out-dir", str(tmp_path / "b"), "--preset", "cpu"])
     assert e.value.code == 2
     assert _run_files(tmp_path / "b") == _run_files(tmp_path / "a")
+    # a config.json from before a field was added resumes with that field at its default
+    saved = json.loads((tmp_path / "b" / "config.json").read_text())
+    del saved["config"]["termination_penalty"]
+    (tmp_path / "b" / "config.json").write_text(json.dumps(saved))
+    train_behaviour(toy_spec(), tmp_path / "b", cfg, seed=1, verbose=False, resume=True)
+    with pytest.raises(CheckpointError, match="termination_penalty"):
+        train_behaviour(toy_spec(), tmp_path / "b", dataclasses.replace(cfg, termination_penalty=1.0), seed=1,
+                        verbose=False, resume=True)
     # snapshots without a checkpoint (a run from before checkpoints) cannot be resumed
     import shutil
     shutil.rmtree(tmp_path / "b" / "checkpoint")

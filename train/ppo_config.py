@@ -19,6 +19,10 @@ class PPOLagConfig:
     falling (reckless -> cautious, DSRL's HalfCheetah 250 -> 10) or rising (DSRL's Ant 20 -> 300).
     PID gains as DSRL (Kp 0.05, Ki 0.005, Kd 0.1); lagrangian_max None = no cap.
     reward_scale / cost_scale multiply r / c for the critics only (advantages are standardised anyway).
+    termination_penalty: subtracted from the reward the critic learns at a termination (a fall, not a time
+    limit), so that falling early is no cheap way to a lower episode cost on tasks with a healthy-state
+    termination (Hopper, Walker2d, Ant); training shaping only: episode metrics and recordings keep the
+    task's reward. 0 = none (DSRL's agents).
     stagger_resets: start envs at random points of their first episode (that episode is not counted), so
     episodes finish in every update rather than all together.
     """
@@ -42,6 +46,7 @@ class PPOLagConfig:
     init_log_std: float = -0.5
     reward_scale: float = 1.0
     cost_scale: float = 1.0
+    termination_penalty: float = 0.0
     normalize_advantages: bool = True
     normalize_obs: bool = True
     obs_clip: float = 10.0
