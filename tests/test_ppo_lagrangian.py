@@ -43,6 +43,38 @@ def test_pid_update_hand_computed():
     assert float(capped.lagrangian) == 2.0
 
 
+def _smoothed_pid_reference(costs, limits, kp, ki, kd, a_p, a_d):
+    """Stooke et al.'s PID Lagrangian with EMA-smoothed P and D inputs, in plain Python floats."""
+    lams, integral, prev_q, P, Q = [], 0.0, 0.0, None, None
+    for c, d in zip(costs, limits):
+        P = c if P is None else a_p * P + (1 - a_p) * c
+        Q = c if Q is None else a_d * Q + (1 - a_d) * c
+        integral = max(0.0, integral + c - d)
+        q = Q - d
+        lams.append(max(0.0, kp * (P - d) + ki * integral + kd * max(0.0, q - prev_q)))
+        prev_q = q
+    return lams
+
+
+def test_smoothed_pid_matches_a_plain_reference_and_tames_noise():
+    rng = np.random.default_rng(0)
+    costs = rng.uniform(0.0, 600.0, 40)  # few long episodes per update: a noisy mean cost, on average 300
+    limits = np.linspace(1000.0, 400.0, 40)  # always above it
+    for a_p, a_d in ((0.0, 0.0), (0.5, 0.9), (0.9, 0.0)):
+        s, got = pid_init(), []
+        for c, d in zip(costs, limits):
+            s = pid_update(s, float(c), float(d), **GAINS, p_smoothing=a_p, d_smoothing=a_d)
+            got.append(float(s.lagrangian))
+        assert got == pytest.approx(_smoothed_pid_reference(costs, limits, **GAINS, a_p=a_p, a_d=a_d), abs=1e-4)
+    raw = _smoothed_pid_reference(costs, limits, **GAINS, a_p=0.0, a_d=0.0)
+    smooth = _smoothed_pid_reference(costs, limits, **GAINS, a_p=0.5, a_d=0.9)
+    # unsmoothed, the derivative term alone lifts lambda far below the limit (jumps of hundreds of cost
+    # units x Kd 0.1); with alpha_d 0.9 the spikes shrink about fivefold
+    assert max(raw) > 20.0 and max(smooth) < 0.25 * max(raw)
+    with pytest.raises(ValueError, match="pid_d_smoothing"):
+        pid_update(pid_init(), 1.0, 0.0, **GAINS, d_smoothing=1.0)
+
+
 def _dsrl_scheduler(epoch, epoch_start, epoch_end, cost_start, cost_end):
     # DSRL's cost_limit_scheduler, verbatim formula.
     x = min(max(0, epoch - epoch_start), epoch_end - epoch_start)

@@ -3,7 +3,12 @@ schedule DSRL's behaviour agents followed (`cost_limit_scheduler` of DSRL's trai
 
 PID step, with error e_k = J_c - d (mean episode cost minus the current cost limit) and relu = max(0, .):
     integral_k = relu(integral_{k-1} + e_k)
-    lambda_k   = relu(Kp * e_k + Ki * integral_k + Kd * relu(e_k - e_{k-1}))
+    lambda_k   = relu(Kp * p_k + Ki * integral_k + Kd * relu(q_k - q_{k-1}))
+where p_k, q_k are the errors of exponentially smoothed costs (Stooke et al.'s alpha_p, alpha_d):
+    P_k = a_p P_{k-1} + (1 - a_p) J_c,  p_k = P_k - d;   Q_k = a_d Q_{k-1} + (1 - a_d) J_c,  q_k = Q_k - d
+(both start at the first measurement; q_0 = 0). With a_p = a_d = 0 (the default) p_k = q_k = e_k: FSRL's
+step. Smoothing matters when few long episodes end per update (locomotion: 10-30 of 1,000 steps), where the
+derivative term otherwise turns the noise of J_c into multiplier spikes far below the limit.
 Everything is a pure function of a `PIDState` pytree, so it runs inside `lax.scan`.
 """
 
@@ -16,33 +21,48 @@ from flax import struct
 
 @struct.dataclass
 class PIDState:
-    """Multiplier state (all float32 scalars): lambda, error integral, previous error."""
+    """Multiplier state (all float32 scalars): lambda, error integral, previous (smoothed) error q_{k-1},
+    the smoothed costs P, Q and whether any measurement has come yet (`measured`, 0 / 1)."""
 
     lagrangian: jax.Array
     integral: jax.Array
     prev_error: jax.Array
+    cost_p: jax.Array
+    cost_d: jax.Array
+    measured: jax.Array
 
 
 def pid_init(lagrangian: float = 0.0) -> PIDState:
     zero = jnp.zeros((), jnp.float32)
-    return PIDState(lagrangian=jnp.asarray(lagrangian, jnp.float32), integral=zero, prev_error=zero)
+    return PIDState(lagrangian=jnp.asarray(lagrangian, jnp.float32), integral=zero, prev_error=zero,
+                    cost_p=zero, cost_d=zero, measured=zero)
 
 
 def pid_update(state: PIDState, ep_cost: jax.Array, cost_limit: jax.Array, *, kp: float, ki: float,
-               kd: float, lagrangian_max: float | None = None, active: jax.Array | bool = True) -> PIDState:
-    """One PID step from the mean episode cost `ep_cost` against `cost_limit`.
+               kd: float, p_smoothing: float = 0.0, d_smoothing: float = 0.0, lagrangian_max: float | None = None,
+               active: jax.Array | bool = True) -> PIDState:
+    """One PID step from the mean episode cost `ep_cost` against `cost_limit` (module doc).
 
+    `p_smoothing` / `d_smoothing` in [0, 1): Stooke et al.'s alpha_p / alpha_d (0: none, FSRL).
     `active` (bool scalar) false leaves the state unchanged (no episode finished in this update: there is no
     cost measurement, as a DSRL epoch without finished episodes would have none). `lagrangian_max` caps
     lambda (None: no cap, as FSRL).
     """
-    error = jnp.asarray(ep_cost, jnp.float32) - jnp.asarray(cost_limit, jnp.float32)
-    diff = jnp.maximum(error - state.prev_error, 0.0)
-    integral = jnp.maximum(state.integral + error, 0.0)
+    for name, a in (("p_smoothing", p_smoothing), ("d_smoothing", d_smoothing)):
+        if not 0.0 <= a < 1.0:
+            raise ValueError(f"{name} (PPOLagConfig.pid_{name}) must be in [0, 1), got {a}")
+    cost = jnp.asarray(ep_cost, jnp.float32)
+    limit = jnp.asarray(cost_limit, jnp.float32)
+    smooth = lambda old, a: jnp.where(state.measured > 0, a * old + (1.0 - a) * cost, cost)
+    cost_p, cost_d = smooth(state.cost_p, p_smoothing), smooth(state.cost_d, d_smoothing)
+    error, error_d = cost_p - limit, cost_d - limit
+    diff = jnp.maximum(error_d - state.prev_error, 0.0)
+    integral = jnp.maximum(state.integral + (cost - limit), 0.0)
     lam = jnp.maximum(kp * error + ki * integral + kd * diff, 0.0)
     if lagrangian_max is not None:
         lam = jnp.minimum(lam, lagrangian_max)
-    new = PIDState(lagrangian=lam, integral=integral, prev_error=error)
+    new = PIDState(lagrangian=lam, integral=integral, prev_error=error_d, cost_p=cost_p, cost_d=cost_d,
+                   measured=jnp.ones((), jnp.float32))
     return jax.tree.map(lambda n, o: jnp.where(active, n, o), new, state)
 
 

@@ -17,7 +17,9 @@ class PPOLagConfig:
     num_minibatches minibatches over them. Snapshots every `snapshot_every` updates (must divide num_updates).
     Cost limit: cost_limit_start -> cost_limit_end, linear over [schedule_start, schedule_end] x num_updates;
     falling (reckless -> cautious, DSRL's HalfCheetah 250 -> 10) or rising (DSRL's Ant 20 -> 300).
-    PID gains as DSRL (Kp 0.05, Ki 0.005, Kd 0.1); lagrangian_max None = no cap.
+    PID gains as DSRL (Kp 0.05, Ki 0.005, Kd 0.1); lagrangian_max None = no cap; pid_p_smoothing /
+    pid_d_smoothing: EMA factors of the cost seen by the P and D terms (Stooke et al.'s alpha_p / alpha_d;
+    0 = none, FSRL; `train.lagrangian`).
     reward_scale / cost_scale multiply r / c for the critics only (advantages are standardised anyway).
     termination_penalty: subtracted from the reward the critic learns at a termination (a fall, not a time
     limit), so that falling early is no cheap way to a lower episode cost on tasks with a healthy-state
@@ -53,6 +55,8 @@ class PPOLagConfig:
     pid_kp: float = 0.05
     pid_ki: float = 0.005
     pid_kd: float = 0.1
+    pid_p_smoothing: float = 0.0
+    pid_d_smoothing: float = 0.0
     lagrangian_init: float = 0.0
     lagrangian_max: float | None = None
     rescale: bool = True

@@ -194,6 +194,7 @@ def make_trainer(env: Env, config: PPOLagConfig) -> Trainer:
         ep_cost = traj.ep_cost.sum() / jnp.maximum(n_eps, 1.0)
         cost_limit = limit_at(ts.update)
         pid = pid_update(ts.pid, ep_cost, cost_limit, kp=config.pid_kp, ki=config.pid_ki, kd=config.pid_kd,
+                         p_smoothing=config.pid_p_smoothing, d_smoothing=config.pid_d_smoothing,
                          lagrangian_max=config.lagrangian_max, active=n_eps > 0)
         ts = ts.replace(pid=pid)
         flat = lambda x: x.reshape((batch_size,) + x.shape[2:])
