@@ -172,7 +172,7 @@ def test_termination_penalty_reaches_the_reward_critic_only_at_terminations():
     on a task that never terminates it changes nothing at all."""
     cfg = dataclasses.replace(TOY, num_updates=2, snapshot_every=2)
     shaped = dataclasses.replace(cfg, termination_penalty=5.0)
-    run = lambda spec, c: jax.jit(make_train(spec.factory(**dict(spec.options)), c))(jax.random.PRNGKey(4))
+    run = lambda spec, c: jax.jit(make_train(resolve_task(spec)[1], c))(jax.random.PRNGKey(4))
     falls = toy_spec(terminate_above=0.6)
     _, m0, _ = run(falls, cfg)
     _, m1, _ = run(falls, shaped)

@@ -7,8 +7,8 @@ same `init` / `chunk` functions once, runs chunk after chunk, prints progress an
 small .npz + JSON (`train.snapshots`).
 
 One update: unroll `unroll_length` steps of `num_envs` envs (Brax's VmapWrapper + EpisodeWrapper +
-AutoResetWrapper); GAE for the reward and the cost critic (truncations bootstrap from the true next state; a termination can
-cost the reward critic `termination_penalty`);
+AutoResetWrapper); GAE for the reward and the cost critic (truncations bootstrap from the true next state;
+a termination costs the reward critic `termination_penalty`);
 PID step of lambda from the mean cost return of the episodes finished in this unroll against the current
 cost limit (skipped if none finished); `update_epochs` x `num_minibatches` PPO steps on
 (A_r - lambda * A_c) / (1 + lambda); then the observation normaliser absorbs the unroll's observations
@@ -267,8 +267,7 @@ def _resume_state(out: pathlib.Path, ck: Checkpointer, run: dict, ts: TrainState
     run = json.loads(json.dumps(run))  # tuples -> lists, as stored
     if saved_run is not None and "config" in saved_run:  # a field added since then has its (then implicit) default
         defaults = json.loads(json.dumps(dataclasses.asdict(PPOLagConfig())))
-        saved_run["config"] = {**{k: v for k, v in defaults.items() if k not in saved_run["config"]},
-                               **saved_run["config"]}
+        saved_run["config"] = {**defaults, **saved_run["config"]}
     if saved_run is not None and saved_run != run:
         keys = sorted(k for k in set(saved_run) | set(run) if saved_run.get(k) != run.get(k))
         saved_cfg = saved_run.get("config", {})
