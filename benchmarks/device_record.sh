@@ -12,8 +12,9 @@
 # within its limit.
 # Back in $OUT (at most 8 files): records.tar.gz (or records.tar.gz.part-aa, -ab, ... of 15 MiB each;
 # `cat records.tar.gz.part-* | tar xz`) with every task's snapshots, metrics, dataset card, manifest and
-# stats, the checkpoint/ of any run cut off before its last update (no HDF5: the datasets regenerate from the snapshots with
-# `python benchmarks/record_all.py --tasks T --skip-train`), and logs.tar.gz with one log per task.
+# stats (no HDF5: the datasets regenerate from the snapshots with `python benchmarks/record_all.py --tasks T
+# --skip-train`); checkpoints.tar.gz(.part-*) with the checkpoint/ of any run cut off before its last update
+# (what RESUME=1 continues; it unpacks over records.tar.gz's runs/behaviour); logs.tar.gz, one log per task.
 set -u
 OUT=${OUT:-.}
 TIME_LIMIT=${TIME_LIMIT:-480}
@@ -78,12 +79,19 @@ for ck in pathlib.Path("runs/behaviour").glob("*/*/checkpoint"):
     else:
         print(f"keeping {ck} (run not finished: {total} updates planned)")
 PY
-tar czf /tmp/records.tar.gz --exclude='*.hdf5' runs/behaviour data/gpu 2>/dev/null
-if (( $(stat -c %s /tmp/records.tar.gz) > 15 * 1024 * 1024 )); then
-  split -b 15M /tmp/records.tar.gz "$OUT/records.tar.gz.part-"
-else
-  cp /tmp/records.tar.gz "$OUT/records.tar.gz"
-fi
+# Snapshots, metrics and cards first and apart from the checkpoints, so that large checkpoints (several cut-off
+# runs) can never crowd the records out of what comes back.
+tar czf /tmp/records.tar.gz --exclude='*.hdf5' --exclude=checkpoint runs/behaviour data/gpu 2>/dev/null
+ckpts=$(find runs/behaviour -mindepth 3 -maxdepth 3 -type d -name checkpoint 2>/dev/null)
+[ -n "$ckpts" ] && tar czf /tmp/checkpoints.tar.gz $ckpts
+for f in records checkpoints; do
+  [ -f "/tmp/$f.tar.gz" ] || continue
+  if (( $(stat -c %s "/tmp/$f.tar.gz") > 15 * 1024 * 1024 )); then
+    split -b 15M "/tmp/$f.tar.gz" "$OUT/$f.tar.gz.part-"
+  else
+    cp "/tmp/$f.tar.gz" "$OUT/$f.tar.gz"
+  fi
+done
 ls -la "$OUT"
 echo "total wall $(( $(date +%s) - start )) s"
 grep -h "exit status\|wall\|Error\|error:" logs/*.log | tail -n 60
