@@ -1,5 +1,10 @@
 """Brax-style wrappers of the MJX tasks.
 
+`BudgetWrapper` is Sauté RL's state augmentation (Sootla et al., ICML 2022): each episode draws a safety
+budget, the observation gains the budget still left, and `info["budget_left"]` tells a learner when it has
+been overspent (Sauté replaces the reward from then on). A policy that sees its remaining budget can spend
+it, so one agent trained over a range of budgets traces the reward-cost frontier.
+
 `SequentialBatchWrapper` makes a task's `reset` and `step` run one batch row after another when they are
 vmapped (`jax.custom_batching.sequential_vmap`: a `lax.map` over the rows), while everything around them
 (a policy, the episode bookkeeping) stays vmapped. Outside vmap it changes nothing.
@@ -16,7 +21,52 @@ cannot wedge; it is slower on CPU (no vectorisation across rows), and on a GPU t
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 from brax.envs.base import Env, State, Wrapper
+
+
+class BudgetWrapper(Wrapper):
+    """Appends the remaining safety budget to the observation (Sauté RL's augmented state).
+
+    `reset(rng)` draws the episode's budget b ~ U(budget_min, budget_max) (from a key folded out of `rng`, so
+    the task's own reset is the unwrapped one); `step` subtracts the step's `info["cost"]`. The observation
+    is `concat(task_obs, [left / budget_max])`; `info["budget_left"]` is what is left after the step (negative
+    once overspent) and `info["budget"]` the episode's budget. The budget left rides in `pipeline_state` as
+    `(task_pipeline_state, left)`, so Brax's AutoResetWrapper, which restores the first pipeline state and
+    observation of an env, refills it. Rewards and costs pass through unchanged.
+    """
+
+    def __init__(self, env: Env, budget_min: float, budget_max: float):
+        if not 0.0 <= budget_min <= budget_max or budget_max <= 0.0:
+            raise ValueError(f"BudgetWrapper needs 0 <= budget_min <= budget_max and budget_max > 0, got "
+                             f"budget_min={budget_min}, budget_max={budget_max}")
+        super().__init__(env)
+        self.budget_min, self.budget_max = float(budget_min), float(budget_max)
+
+    @property
+    def observation_size(self) -> int:
+        return int(self.env.observation_size) + 1
+
+    def task_observation(self, obs: jax.Array) -> jax.Array:
+        """The wrapped task's own observation (the budget feature dropped)."""
+        return obs[..., :-1]
+
+    def _augment(self, state: State, ps, left: jax.Array, budget: jax.Array) -> State:
+        feature = (left / self.budget_max).astype(state.obs.dtype)[..., None]
+        info = {**state.info, "budget_left": left, "budget": budget}
+        return state.replace(pipeline_state=(ps, left), obs=jnp.concatenate([state.obs, feature], -1), info=info)
+
+    def reset(self, rng: jax.Array) -> State:
+        state = self.env.reset(rng)
+        budget = jax.random.uniform(jax.random.fold_in(rng, 0x5A07E), (), jnp.float32, self.budget_min,
+                                    self.budget_max)
+        return self._augment(state, state.pipeline_state, budget, budget)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        ps, left = state.pipeline_state
+        inner = self.env.step(state.replace(pipeline_state=ps, obs=self.task_observation(state.obs)), action)
+        left = left - inner.info["cost"].astype(jnp.float32)
+        return self._augment(inner, inner.pipeline_state, left, state.info["budget"])
 
 
 class SequentialBatchWrapper(Wrapper):

@@ -25,6 +25,11 @@ class PPOLagConfig:
     limit), so that falling early is no cheap way to a lower episode cost on tasks with a healthy-state
     termination (Hopper, Walker2d, Ant); training shaping only: episode metrics and recordings keep the
     task's reward. 0 = none (DSRL's agents).
+    saute_budget_max > 0 turns the agent into Sauté RL (Sootla et al. 2022; `envs.BudgetWrapper`): every env
+    draws a budget from U(saute_budget_min, saute_budget_max) for all its episodes, the policy sees the budget
+    left, the reward critic learns -saute_penalty instead of the reward on steps after the budget is overspent,
+    and the multiplier stays 0 (the cost limit and PID settings are not used). Its snapshots take the
+    augmented observation; recordings draw a budget per episode and store the task's observation.
     stagger_resets: start envs at random points of their first episode (that episode is not counted), so
     episodes finish in every update rather than all together.
     """
@@ -49,6 +54,9 @@ class PPOLagConfig:
     reward_scale: float = 1.0
     cost_scale: float = 1.0
     termination_penalty: float = 0.0
+    saute_budget_min: float = 0.0
+    saute_budget_max: float = 0.0
+    saute_penalty: float = 0.0
     normalize_advantages: bool = True
     normalize_obs: bool = True
     obs_clip: float = 10.0
@@ -96,6 +104,17 @@ def resolve_task(task, env_options: dict | None = None):
     """(TaskSpec, env) of `task_spec(task, env_options)`."""
     spec = task_spec(task, env_options)
     return spec, spec.factory(**dict(spec.options))
+
+
+def policy_env(env, config):
+    """The env a behaviour policy acts in: `env` itself, or `envs.BudgetWrapper(env, ...)` for a Sauté agent
+    (`config`: a PPOLagConfig or its dict, as snapshot metadata keep it; fields it lacks take the defaults)."""
+    from envs.wrappers import BudgetWrapper  # noqa: PLC0415
+
+    c = {**dataclasses.asdict(PPOLagConfig()), **(config if isinstance(config, dict) else dataclasses.asdict(config))}
+    if c["saute_budget_max"] > 0:
+        return BudgetWrapper(env, c["saute_budget_min"], c["saute_budget_max"])
+    return env
 
 
 def changed_env_options(spec) -> dict:

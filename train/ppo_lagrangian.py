@@ -8,7 +8,8 @@ small .npz + JSON (`train.snapshots`).
 
 One update: unroll `unroll_length` steps of `num_envs` envs (Brax's VmapWrapper + EpisodeWrapper +
 AutoResetWrapper); GAE for the reward and the cost critic (truncations bootstrap from the true next state;
-a termination costs the reward critic `termination_penalty`);
+a termination costs the reward critic `termination_penalty`; a Sauté agent's critic sees -saute_penalty
+on the steps after its budget is overspent);
 PID step of lambda from the mean cost return of the episodes finished in this unroll against the current
 cost limit (skipped if none finished); `update_epochs` x `num_minibatches` PPO steps on
 (A_r - lambda * A_c) / (1 + lambda); then the observation normaliser absorbs the unroll's observations
@@ -39,8 +40,8 @@ from eval.report import atomic_write
 
 from train import networks as nets
 from train.lagrangian import PIDState, cost_limit_schedule, pid_init, pid_update
-from train.ppo_config import (PPOLagConfig, changed_env_options, config_from_args, make_arg_parser, resolve_task,
-                              task_config, task_spec_or_exit)
+from train.ppo_config import (PPOLagConfig, changed_env_options, config_from_args, make_arg_parser, policy_env,
+                              resolve_task, task_config, task_spec_or_exit)
 from train.ppo_losses import PPOBatch, compute_gae, ppo_lagrangian_loss
 from train.pipeline import check_run_dir
 from train.snapshots import list_snapshots, save_snapshot
@@ -90,6 +91,7 @@ class Transition:
     reward: jax.Array
     cost: jax.Array
     termination: jax.Array
+    budget_left: jax.Array  # after the step (Sauté agents; 0 otherwise)
     done: jax.Array
     ep_done: jax.Array  # episode finished and counted (valid)
     ep_ret: jax.Array
@@ -125,6 +127,8 @@ def make_trainer(env: Env, config: PPOLagConfig) -> Trainer:
     batch_size = config.num_envs * config.unroll_length
     if batch_size % config.num_minibatches:
         raise ValueError(f"num_envs * unroll_length ({batch_size}) must divide into {config.num_minibatches} minibatches")
+    saute = config.saute_budget_max > 0
+    env = policy_env(env, config)
     wenv = brax_training.wrap(NextObsWrapper(env), episode_length=config.episode_length)
     obs_size, act_size = int(env.observation_size), int(env.action_size)
     networks = nets.make_networks(obs_size, act_size, config.hidden_sizes, config.activation, config.init_log_std)
@@ -164,8 +168,10 @@ def make_trainer(env: Env, config: PPOLagConfig) -> Trainer:
         termination = done * (1.0 - nstate.info["truncation"].astype(jnp.float32))
         ret, ep_cost = acc.ret + reward, acc.cost + cost
         counted = done * acc.valid
+        left = nstate.info["budget_left"] if saute else jnp.zeros_like(reward)
         tr = Transition(obs=env_state.obs, next_obs=nstate.info["next_obs"], action=raw, logp=logp,
-                        reward=reward, cost=cost, termination=termination, done=done, ep_done=counted,
+                        reward=reward, cost=cost, termination=termination, budget_left=left, done=done,
+                        ep_done=counted,
                         ep_ret=counted * ret, ep_cost=counted * ep_cost)
         acc = EpisodeAcc(ret * (1.0 - done), ep_cost * (1.0 - done), jnp.maximum(acc.valid, done))
         return (nstate, acc, key), tr
@@ -183,7 +189,8 @@ def make_trainer(env: Env, config: PPOLagConfig) -> Trainer:
                                                  length=config.unroll_length)
         nobs, nnext = norm_of(ts, traj.obs), norm_of(ts, traj.next_obs)
         crit = lambda name, x: networks.critic(ts.params[name], x)
-        critic_reward = (traj.reward - config.termination_penalty * traj.termination) * config.reward_scale
+        reward = jnp.where(traj.budget_left < 0, -config.saute_penalty, traj.reward) if saute else traj.reward
+        critic_reward = (reward - config.termination_penalty * traj.termination) * config.reward_scale
         adv_r, tgt_r = compute_gae(critic_reward, crit("critic_r", nobs),
                                    crit("critic_r", nnext), traj.termination, traj.done, config.gamma,
                                    config.gae_lambda)
@@ -195,7 +202,7 @@ def make_trainer(env: Env, config: PPOLagConfig) -> Trainer:
         cost_limit = limit_at(ts.update)
         pid = pid_update(ts.pid, ep_cost, cost_limit, kp=config.pid_kp, ki=config.pid_ki, kd=config.pid_kd,
                          p_smoothing=config.pid_p_smoothing, d_smoothing=config.pid_d_smoothing,
-                         lagrangian_max=config.lagrangian_max, active=n_eps > 0)
+                         lagrangian_max=config.lagrangian_max, active=(n_eps > 0) & (not saute))
         ts = ts.replace(pid=pid)
         flat = lambda x: x.reshape((batch_size,) + x.shape[2:])
         data = PPOBatch(nobs=flat(nobs), actions=flat(traj.action), logp=flat(traj.logp), adv_r=flat(adv_r),
@@ -254,7 +261,7 @@ def snapshot_meta(task_name: str, env: Env, config: PPOLagConfig, seed: int, sta
     update = int(stats["update"])
     return {"task": task_name, "seed": int(seed), "update": update,
             "env_steps": update * config.num_envs * config.unroll_length,
-            "observation_size": int(env.observation_size), "action_size": int(env.action_size),
+            "observation_size": int(policy_env(env, config).observation_size), "action_size": int(env.action_size),
             "hidden_sizes": list(config.hidden_sizes), "activation": config.activation, "obs_clip": config.obs_clip,
             "episode_length": config.episode_length,
             **{k: float(v) for k, v in stats.items() if k != "update"},

@@ -39,7 +39,8 @@ from copdt_jax import dsrl_io, loops
 from eval.report import atomic_write
 from train import networks as nets
 from train.dataset_card import dataset_card, dataset_stats  # noqa: F401  (re-exported)
-from train.ppo_config import add_env_option_argument, changed_env_options, resolve_task, task_spec_or_exit
+from train.ppo_config import (add_env_option_argument, changed_env_options, policy_env, resolve_task,
+                              task_spec_or_exit)
 from train.snapshots import list_snapshots, load_snapshot
 
 _STEP_KEYS = ("observations", "next_observations", "actions", "rewards", "costs", "terminals", "timeouts")
@@ -52,7 +53,10 @@ def make_recording_episode_fn(env, act, episode_length: int, chunk: int = 50):
 
     The time loop is `copdt_jax.loops.scan_while` (chunks of `chunk` steps; it stops once the episode has
     ended, under vmap once every episode of the batch has), so batches of terminating tasks (Hopper,
-    Walker2d, Ant) stop early. The recorded steps do not depend on `chunk` (step t always uses key t)."""
+    Walker2d, Ant) stop early. The recorded steps do not depend on `chunk` (step t always uses key t).
+    The policy sees `state.obs`; the recorded observations are the task's own (`env.task_observation`, for an
+    `envs.BudgetWrapper`: without the budget feature)."""
+    task_obs = getattr(env, "task_observation", lambda obs: obs)
 
     def episode(params, key):
         key_reset, key_steps = jax.random.split(key)
@@ -64,7 +68,7 @@ def make_recording_episode_fn(env, act, episode_length: int, chunk: int = 50):
             action = act(params, state.obs, t, key_t)
             nstate = env.step(state, action)
             term = nstate.done > 0
-            out = {"observations": state.obs, "next_observations": nstate.obs, "actions": action,
+            out = {"observations": task_obs(state.obs), "next_observations": task_obs(nstate.obs), "actions": action,
                    "rewards": nstate.reward, "costs": nstate.info["cost"], "terminals": term,
                    "timeouts": ~term & (t == episode_length - 1), "valid": alive}
             state = jax.tree.map(lambda n, o: jnp.where(alive, n, o), nstate, state)
@@ -203,6 +207,15 @@ def rollout_snapshots(task, snapshot_dir, *, seed: int = 0, episodes_per_snapsho
                 raise ValueError(f"{p}: {k}={meta[k]!r} differs from {paths[0]}'s {meta0[k]!r}")
     if meta0["task"] != spec.name:
         raise ValueError(f"snapshots in {paths[0].parent} are for {meta0['task']!r}, not {spec.name!r}")
+    budgets = lambda meta: [meta.get("config", {}).get(k, 0.0) for k in ("saute_budget_min", "saute_budget_max")]
+    for (_, meta), p in zip(loaded, paths):
+        if budgets(meta) != budgets(meta0):
+            raise ValueError(f"{p}: Sauté budget range {budgets(meta)} differs from {paths[0]}'s {budgets(meta0)} "
+                             "(0 = a plain agent); record them apart")
+    env = policy_env(env, meta0.get("config", {}))  # a Sauté agent acts in the budget-augmented task
+    if int(env.observation_size) != meta0["observation_size"]:
+        raise ValueError(f"{paths[0]}: observation_size {meta0['observation_size']} does not match the task "
+                         f"{spec.name!r} ({int(env.observation_size)})")
     networks = nets.make_networks(meta0["observation_size"], meta0["action_size"], meta0["hidden_sizes"],
                                   meta0["activation"])
     noise = np.asarray(noise_levels, np.float32)
