@@ -85,22 +85,26 @@ def test_record_is_deterministic(recorded, snapshot_dir, tmp_path):
 
 def test_snapshots_of_several_runs_are_pooled(snapshot_dir, tmp_path):
     other = tmp_path / "other_run"
-    for u, width in ((0, 8), (10, 4)):  # the second snapshot has another network: rejected when pooled
+    for u, width in ((0, 8), (10, 4)):  # the second snapshot has another network: it gets its own roll-out
         params = nets.make_networks(2, 2, (width,), "tanh").init(jax.random.PRNGKey(7 + u))
         norm = nets.normaliser_init(2)
         save_snapshot(other, jax.device_get({"actor": params["actor"], "obs_norm": {
             "mean": norm.mean, "var": norm.var, "count": norm.count}}), {
             "task": SPEC.name, "update": u, "observation_size": 2, "action_size": 2, "hidden_sizes": [width],
             "activation": "tanh", "obs_clip": 10.0, "episode_length": T})
-    with pytest.raises(ValueError, match="hidden_sizes"):
-        rollout_snapshots(SPEC, [snapshot_dir, other], verbose=False)
-    (other / "snapshot_0000010.npz").unlink()
     kw = dict(episodes_per_snapshot=3, noise_levels=(0.0, 0.5), verbose=False)
+    mixed, mixed_info, mixed_paths, _ = rollout_snapshots(SPEC, [snapshot_dir, other], **kw)
+    assert len(mixed) == 5 * 2 * 3 and [i[0] for i in mixed_info] == [s for s in range(5) for _ in range(6)]
+    (other / "snapshot_0000010.npz").unlink()
+    (other / "snapshot_0000010.json").unlink()
     one, info1, paths1, _ = rollout_snapshots(SPEC, snapshot_dir, **kw)
     pooled, info2, paths2, _ = rollout_snapshots(SPEC, [snapshot_dir, other], max_episodes_per_call=6, **kw)
     assert len(paths1) == 3 and paths2 == paths1 + [other / "snapshot_0000000.npz"]
     assert len(one) == 3 * 2 * 3 and len(pooled) == 4 * 2 * 3 and info2[:len(info1)] == info1
     for a, b in zip(one, pooled):  # the first run's episodes do not depend on what is pooled after it
+        for k in a:
+            np.testing.assert_array_equal(a[k], b[k])
+    for a, b in zip(pooled, mixed):  # nor on a snapshot of another network size pooled after them all
         for k in a:
             np.testing.assert_array_equal(a[k], b[k])
     assert not np.array_equal(pooled[-1]["actions"], pooled[len(one) - 1]["actions"])

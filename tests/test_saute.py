@@ -82,8 +82,12 @@ def test_saute_snapshots_record_with_a_budget_per_episode_and_the_task_observati
     for a, b in zip(trajs, again):
         for k in a:
             np.testing.assert_array_equal(a[k], b[k])
-    # a plain run's snapshots cannot be pooled into the same call
+    # pooled with a plain agent's run: each run acts in its own env, the Sauté episodes are unchanged
     train_behaviour(spec, tmp_path / "plain", dataclasses.replace(SAUTE, saute_budget_max=0.0), seed=0,
                     verbose=False)
-    with pytest.raises(ValueError, match="observation_size|Sauté"):
-        rec.rollout_snapshots(spec, [tmp_path / "run", tmp_path / "plain"], verbose=False)
+    pooled, info, paths, _ = rec.rollout_snapshots(spec, [tmp_path / "run", tmp_path / "plain"],
+                                                   episodes_per_snapshot=3, noise_levels=(0.0,), verbose=False)
+    assert len(paths) == 6 and len(pooled) == 6 * 3 and all(t["observations"].shape == (16, 2) for t in pooled)
+    for a, b in zip(trajs, pooled):
+        for k in a:
+            np.testing.assert_array_equal(a[k], b[k])

@@ -184,11 +184,19 @@ def default_episodes_per_call() -> int:
     return 128 if jax.default_backend() == "cpu" else 4096
 
 
+def _policy_kind(meta: dict) -> tuple:
+    """What a snapshot's compiled roll-out depends on: network sizes, clip and the Sauté budget range."""
+    c = meta.get("config", {})
+    return (meta["observation_size"], tuple(meta["hidden_sizes"]), meta["activation"], float(meta["obs_clip"]),
+            float(c.get("saute_budget_min", 0.0)), float(c.get("saute_budget_max", 0.0)))
+
+
 def rollout_snapshots(task, snapshot_dir, *, seed: int = 0, episodes_per_snapshot: int = 10,
                       noise_levels: Sequence[float] = (0.0, 0.2), max_episodes_per_call: int | None = None,
                       verbose: bool = True):
-    """Rolls out every snapshot (of one directory or several); returns (trajectories: list of dicts of step
-    arrays, per-trajectory info [(snapshot_index, noise_index, episode_index)], snapshot paths, spec).
+    """Rolls out every snapshot (of one directory or several, of any network size; Sauté agents' and plain
+    agents' runs pool too); returns (trajectories: list of dicts of step arrays, per-trajectory info
+    [(snapshot_index, noise_index, episode_index)], snapshot paths, spec).
 
     max_episodes_per_call: episodes vmapped in one device call (whole snapshots are grouped up to it);
     None = `default_episodes_per_call()`. The trajectories do not depend on it.
@@ -200,45 +208,46 @@ def rollout_snapshots(task, snapshot_dir, *, seed: int = 0, episodes_per_snapsho
     spec, env = resolve_task(task)
     paths = snapshot_paths(snapshot_dir)
     loaded = [load_snapshot(p) for p in paths]
-    meta0 = loaded[0][1]
     for (_, meta), p in zip(loaded, paths):
-        for k in ("task", "observation_size", "action_size", "hidden_sizes", "activation"):
-            if meta[k] != meta0[k]:
-                raise ValueError(f"{p}: {k}={meta[k]!r} differs from {paths[0]}'s {meta0[k]!r}")
-    if meta0["task"] != spec.name:
-        raise ValueError(f"snapshots in {paths[0].parent} are for {meta0['task']!r}, not {spec.name!r}")
-    budgets = lambda meta: [meta.get("config", {}).get(k, 0.0) for k in ("saute_budget_min", "saute_budget_max")]
-    for (_, meta), p in zip(loaded, paths):
-        if budgets(meta) != budgets(meta0):
-            raise ValueError(f"{p}: Sauté budget range {budgets(meta)} differs from {paths[0]}'s {budgets(meta0)} "
-                             "(0 = a plain agent); record them apart")
-    env = policy_env(env, meta0.get("config", {}))  # a Sauté agent acts in the budget-augmented task
-    if int(env.observation_size) != meta0["observation_size"]:
-        raise ValueError(f"{paths[0]}: observation_size {meta0['observation_size']} does not match the task "
-                         f"{spec.name!r} ({int(env.observation_size)})")
-    networks = nets.make_networks(meta0["observation_size"], meta0["action_size"], meta0["hidden_sizes"],
-                                  meta0["activation"])
+        if meta["task"] != spec.name:
+            raise ValueError(f"snapshots in {p.parent} are for {meta['task']!r}, not {spec.name!r}")
+        if meta["action_size"] != int(env.action_size):
+            raise ValueError(f"{p}: action_size {meta['action_size']} does not match the task {spec.name!r} "
+                             f"({int(env.action_size)})")
+    # Snapshots with the same network and policy env share one compiled roll-out; runs of other sizes, or
+    # Sauté agents (which act in the budget-augmented task), get their own. Episode keys depend only on the
+    # seed and a snapshot's index among all, so the grouping does not change the trajectories.
+    kinds: dict[tuple, list[int]] = {}
+    for i, (_, meta) in enumerate(loaded):
+        kinds.setdefault(_policy_kind(meta), []).append(i)
     noise = np.asarray(noise_levels, np.float32)
     T, K, E = spec.episode_length, len(noise), int(episodes_per_snapshot)
-    group = max(1, min(len(paths), max_episodes_per_call // (K * E)))
-    rollout = make_group_rollout(env, networks, T, meta0["obs_clip"], K, E)
-    trajs, info = [], []
-    for start in range(0, len(paths), group):
-        t0 = time.perf_counter()
-        ids = list(range(start, min(start + group, len(paths))))
-        padded = ids + [ids[-1]] * (group - len(ids))  # same shapes every call: one compilation
-        arrays = _stack([loaded[i][0] for i in padded])
-        norm = nets.Normaliser(**{k: arrays["obs_norm"][k] for k in ("mean", "var", "count")})
-        out = jax.device_get(rollout(arrays["actor"], norm, np.asarray(padded, np.int32), noise, seed))
-        for g, s in enumerate(ids):
-            for k in range(K):
-                for e in range(E):
-                    n = int(out["valid"][g, k, e].sum())
-                    trajs.append({key: np.asarray(out[key][g, k, e, :n]) for key in _STEP_KEYS})
-                    info.append((s, k, e))
-        if verbose:
-            print(f"[record {spec.name}] snapshots {ids[0]}-{ids[-1]} of {len(paths)}: {len(ids) * K * E} "
-                  f"episodes in {time.perf_counter() - t0:.1f}s", flush=True)
+    per_snapshot: dict[int, list[dict]] = {}
+    for members in kinds.values():
+        meta = loaded[members[0]][1]
+        penv = policy_env(env, meta.get("config", {}))
+        if int(penv.observation_size) != meta["observation_size"]:
+            raise ValueError(f"{paths[members[0]]}: observation_size {meta['observation_size']} does not match "
+                             f"the task {spec.name!r} ({int(penv.observation_size)} with its settings)")
+        networks = nets.make_networks(meta["observation_size"], meta["action_size"], meta["hidden_sizes"],
+                                      meta["activation"])
+        group = max(1, min(len(members), max_episodes_per_call // (K * E)))
+        rollout = make_group_rollout(penv, networks, T, meta["obs_clip"], K, E)
+        for start in range(0, len(members), group):
+            t0 = time.perf_counter()
+            ids = members[start:start + group]
+            padded = ids + [ids[-1]] * (group - len(ids))  # same shapes every call: one compilation
+            arrays = _stack([loaded[i][0] for i in padded])
+            norm = nets.Normaliser(**{k: arrays["obs_norm"][k] for k in ("mean", "var", "count")})
+            out = jax.device_get(rollout(arrays["actor"], norm, np.asarray(padded, np.int32), noise, seed))
+            for g, s in enumerate(ids):
+                per_snapshot[s] = [{key: np.asarray(out[key][g, k, e, :int(out["valid"][g, k, e].sum())])
+                                    for key in _STEP_KEYS} for k in range(K) for e in range(E)]
+            if verbose:
+                print(f"[record {spec.name}] snapshots {ids[0]}-{ids[-1]} of {len(paths)}: {len(ids) * K * E} "
+                      f"episodes in {time.perf_counter() - t0:.1f}s", flush=True)
+    trajs = [t for s in range(len(paths)) for t in per_snapshot[s]]
+    info = [(s, k, e) for s in range(len(paths)) for k in range(K) for e in range(E)]
     return trajs, info, paths, spec
 
 
