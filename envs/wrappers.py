@@ -30,18 +30,22 @@ class BudgetWrapper(Wrapper):
 
     `reset(rng)` draws the episode's budget b ~ U(budget_min, budget_max) (from a key folded out of `rng`, so
     the task's own reset is the unwrapped one); `step` subtracts the step's `info["cost"]`. The observation
-    is `concat(task_obs, [left / budget_max])`; `info["budget_left"]` is what is left after the step (negative
-    once overspent) and `info["budget"]` the episode's budget. The budget left rides in `pipeline_state` as
+    is `concat(task_obs, [left / scale])` (scale defaults to budget_max; pass the training's budget_max to run a
+    trained policy at one fixed budget, budget_min = budget_max = b); `info["budget_left"]` is what is left
+    after the step (negative once overspent) and `info["budget"]` the episode's budget. The budget left rides in `pipeline_state` as
     `(task_pipeline_state, left)`, so Brax's AutoResetWrapper, which restores the first pipeline state and
     observation of an env, refills it. Rewards and costs pass through unchanged.
     """
 
-    def __init__(self, env: Env, budget_min: float, budget_max: float):
+    def __init__(self, env: Env, budget_min: float, budget_max: float, scale: float | None = None):
         if not 0.0 <= budget_min <= budget_max or budget_max <= 0.0:
             raise ValueError(f"BudgetWrapper needs 0 <= budget_min <= budget_max and budget_max > 0, got "
                              f"budget_min={budget_min}, budget_max={budget_max}")
+        if scale is not None and scale <= 0.0:
+            raise ValueError(f"BudgetWrapper: scale must be > 0, got {scale}")
         super().__init__(env)
         self.budget_min, self.budget_max = float(budget_min), float(budget_max)
+        self.scale = float(budget_max if scale is None else scale)
 
     @property
     def observation_size(self) -> int:
@@ -52,7 +56,7 @@ class BudgetWrapper(Wrapper):
         return obs[..., :-1]
 
     def _augment(self, state: State, ps, left: jax.Array, budget: jax.Array) -> State:
-        feature = (left / self.budget_max).astype(state.obs.dtype)[..., None]
+        feature = (left / self.scale).astype(state.obs.dtype)[..., None]
         info = {**state.info, "budget_left": left, "budget": budget}
         return state.replace(pipeline_state=(ps, left), obs=jnp.concatenate([state.obs, feature], -1), info=info)
 
