@@ -38,11 +38,12 @@ class BudgetWrapper(Wrapper):
     """
 
     def __init__(self, env: Env, budget_min: float, budget_max: float, scale: float | None = None):
-        if not 0.0 <= budget_min <= budget_max or budget_max <= 0.0:
-            raise ValueError(f"BudgetWrapper needs 0 <= budget_min <= budget_max and budget_max > 0, got "
-                             f"budget_min={budget_min}, budget_max={budget_max}")
-        if scale is not None and scale <= 0.0:
-            raise ValueError(f"BudgetWrapper: scale must be > 0, got {scale}")
+        if not 0.0 <= budget_min <= budget_max:
+            raise ValueError(f"BudgetWrapper needs 0 <= budget_min <= budget_max, got budget_min={budget_min}, "
+                             f"budget_max={budget_max}")
+        if (budget_max if scale is None else scale) <= 0.0:
+            raise ValueError(f"BudgetWrapper: the feature's scale (budget_max unless given) must be > 0, got "
+                             f"scale={scale}, budget_max={budget_max}")
         super().__init__(env)
         self.budget_min, self.budget_max = float(budget_min), float(budget_max)
         self.scale = float(budget_max if scale is None else scale)

@@ -46,14 +46,15 @@ def test_budget_wrapper_counts_down_refills_at_reset_and_keeps_the_task_observat
 
 
 def test_budget_wrapper_rejects_bad_ranges_and_runs_a_fixed_budget_on_the_training_scale():
-    for lo, hi in ((3.0, 2.0), (-1.0, 2.0), (0.0, 0.0)):
+    for lo, hi in ((3.0, 2.0), (-1.0, 2.0)):
         with pytest.raises(ValueError, match="budget_min"):
             BudgetWrapper(ToyCostEnv(), lo, hi)
-    with pytest.raises(ValueError, match="scale"):
-        BudgetWrapper(ToyCostEnv(), 1.0, 2.0, scale=0.0)
-    fixed = BudgetWrapper(ToyCostEnv(), 30.0, 30.0, scale=120.0)
-    state = fixed.reset(jax.random.PRNGKey(2))
-    assert float(state.info["budget"]) == 30.0 and float(state.obs[-1]) == pytest.approx(0.25)
+    for hi, scale in ((0.0, None), (2.0, 0.0)):
+        with pytest.raises(ValueError, match="scale"):
+            BudgetWrapper(ToyCostEnv(), 0.0, hi, scale=scale)
+    for b in (30.0, 0.0):  # one fixed budget, fed to the policy on the training's scale
+        state = BudgetWrapper(ToyCostEnv(), b, b, scale=120.0).reset(jax.random.PRNGKey(2))
+        assert float(state.info["budget"]) == b and float(state.obs[-1]) == pytest.approx(b / 120.0)
 
 
 SAUTE = PPOLagConfig(num_envs=8, unroll_length=16, num_updates=4, num_minibatches=4, snapshot_every=2,
