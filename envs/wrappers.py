@@ -56,22 +56,26 @@ class BudgetWrapper(Wrapper):
         """The wrapped task's own observation (the budget feature dropped)."""
         return obs[..., :-1]
 
-    def _augment(self, state: State, ps, left: jax.Array, budget: jax.Array) -> State:
+    def _augment(self, state: State, left: jax.Array, budget: jax.Array) -> State:
         feature = (left / self.scale).astype(state.obs.dtype)[..., None]
         info = {**state.info, "budget_left": left, "budget": budget}
-        return state.replace(pipeline_state=(ps, left), obs=jnp.concatenate([state.obs, feature], -1), info=info)
+        return state.replace(pipeline_state=(state.pipeline_state, left),
+                             obs=jnp.concatenate([state.obs, feature], -1), info=info)
 
     def reset(self, rng: jax.Array) -> State:
-        state = self.env.reset(rng)
         budget = jax.random.uniform(jax.random.fold_in(rng, 0x5A07E), (), jnp.float32, self.budget_min,
                                     self.budget_max)
-        return self._augment(state, state.pipeline_state, budget, budget)
+        return self.reset_with_budget(rng, budget)
+
+    def reset_with_budget(self, rng: jax.Array, budget: jax.Array) -> State:
+        """`reset` with a given (possibly traced) budget instead of a drawn one."""
+        budget = jnp.asarray(budget, jnp.float32)
+        return self._augment(self.env.reset(rng), budget, budget)
 
     def step(self, state: State, action: jax.Array) -> State:
         ps, left = state.pipeline_state
         inner = self.env.step(state.replace(pipeline_state=ps, obs=self.task_observation(state.obs)), action)
-        left = left - inner.info["cost"].astype(jnp.float32)
-        return self._augment(inner, inner.pipeline_state, left, state.info["budget"])
+        return self._augment(inner, left - inner.info["cost"].astype(jnp.float32), state.info["budget"])
 
 
 class SequentialBatchWrapper(Wrapper):

@@ -106,15 +106,21 @@ def resolve_task(task, env_options: dict | None = None):
     return spec, spec.factory(**dict(spec.options))
 
 
+def saute_budgets(config) -> tuple[float, float] | None:
+    """(saute_budget_min, saute_budget_max) of a Sauté agent, None for a plain one (`config`: a PPOLagConfig or
+    its dict, as snapshot metadata keep it; fields it lacks take the defaults)."""
+    c = config if isinstance(config, dict) else dataclasses.asdict(config)
+    lo, hi = (float(c.get(k, getattr(PPOLagConfig, k))) for k in ("saute_budget_min", "saute_budget_max"))
+    return (lo, hi) if hi > 0 else None
+
+
 def policy_env(env, config):
     """The env a behaviour policy acts in: `env` itself, or `envs.BudgetWrapper(env, ...)` for a Sauté agent
-    (`config`: a PPOLagConfig or its dict, as snapshot metadata keep it; fields it lacks take the defaults)."""
+    (`config` as for `saute_budgets`)."""
     from envs.wrappers import BudgetWrapper  # noqa: PLC0415
 
-    c = {**dataclasses.asdict(PPOLagConfig()), **(config if isinstance(config, dict) else dataclasses.asdict(config))}
-    if c["saute_budget_max"] > 0:
-        return BudgetWrapper(env, c["saute_budget_min"], c["saute_budget_max"])
-    return env
+    budgets = saute_budgets(config)
+    return env if budgets is None else BudgetWrapper(env, *budgets)
 
 
 def changed_env_options(spec) -> dict:

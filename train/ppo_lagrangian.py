@@ -41,7 +41,7 @@ from eval.report import atomic_write
 from train import networks as nets
 from train.lagrangian import PIDState, cost_limit_schedule, pid_init, pid_update
 from train.ppo_config import (PPOLagConfig, changed_env_options, config_from_args, make_arg_parser, policy_env,
-                              resolve_task, task_config, task_spec_or_exit)
+                              resolve_task, saute_budgets, task_config, task_spec_or_exit)
 from train.ppo_losses import PPOBatch, compute_gae, ppo_lagrangian_loss
 from train.pipeline import check_run_dir
 from train.snapshots import list_snapshots, save_snapshot
@@ -127,7 +127,7 @@ def make_trainer(env: Env, config: PPOLagConfig) -> Trainer:
     batch_size = config.num_envs * config.unroll_length
     if batch_size % config.num_minibatches:
         raise ValueError(f"num_envs * unroll_length ({batch_size}) must divide into {config.num_minibatches} minibatches")
-    saute = config.saute_budget_max > 0
+    saute = saute_budgets(config) is not None
     env = policy_env(env, config)
     wenv = brax_training.wrap(NextObsWrapper(env), episode_length=config.episode_length)
     obs_size, act_size = int(env.observation_size), int(env.action_size)

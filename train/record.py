@@ -40,7 +40,7 @@ from eval.report import atomic_write
 from train import networks as nets
 from train.dataset_card import dataset_card, dataset_stats  # noqa: F401  (re-exported)
 from train.ppo_config import (add_env_option_argument, changed_env_options, policy_env, resolve_task,
-                              task_spec_or_exit)
+                              saute_budgets, task_spec_or_exit)
 from train.snapshots import list_snapshots, load_snapshot
 
 _STEP_KEYS = ("observations", "next_observations", "actions", "rewards", "costs", "terminals", "timeouts")
@@ -186,9 +186,8 @@ def default_episodes_per_call() -> int:
 
 def _policy_kind(meta: dict) -> tuple:
     """What a snapshot's compiled roll-out depends on: network sizes, clip and the Sauté budget range."""
-    c = meta.get("config", {})
     return (meta["observation_size"], tuple(meta["hidden_sizes"]), meta["activation"], float(meta["obs_clip"]),
-            float(c.get("saute_budget_min", 0.0)), float(c.get("saute_budget_max", 0.0)))
+            saute_budgets(meta.get("config", {})))
 
 
 def rollout_snapshots(task, snapshot_dir, *, seed: int = 0, episodes_per_snapshot: int = 10,
