@@ -37,7 +37,7 @@ def main(argv=None) -> None:
         from envs import BudgetWrapper
         from train import networks as nets
         from train.ppo_config import resolve_task, saute_budgets
-        from train.record import make_episode_fn
+        from train.record import make_episode_fn, policy_kind
         from train.snapshots import load_snapshot
 
     class AtBudget(Wrapper):
@@ -71,8 +71,7 @@ def main(argv=None) -> None:
         saute = saute_budgets(meta.get("config", {}))
         if saute is None:
             p.error(f"{path}: not a Sauté agent's snapshot (its config has no saute_budget_max > 0)")
-        kind = (meta["task"], meta["observation_size"], tuple(meta["hidden_sizes"]), meta["activation"],
-                meta["obs_clip"], saute[1])
+        kind = (meta["task"], policy_kind(meta))
         if kind not in sweeps:
             sweeps[kind] = make_sweep(meta, saute[1])
         out = jax.device_get(sweeps[kind](arrays["actor"], nets.Normaliser(**arrays["obs_norm"]), budgets, keys))

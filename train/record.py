@@ -184,7 +184,7 @@ def default_episodes_per_call() -> int:
     return 128 if jax.default_backend() == "cpu" else 4096
 
 
-def _policy_kind(meta: dict) -> tuple:
+def policy_kind(meta: dict) -> tuple:
     """What a snapshot's compiled roll-out depends on: network sizes, clip and the Sauté budget range."""
     return (meta["observation_size"], tuple(meta["hidden_sizes"]), meta["activation"], float(meta["obs_clip"]),
             saute_budgets(meta.get("config", {})))
@@ -218,7 +218,7 @@ def rollout_snapshots(task, snapshot_dir, *, seed: int = 0, episodes_per_snapsho
     # seed and a snapshot's index among all, so the grouping does not change the trajectories.
     kinds: dict[tuple, list[int]] = {}
     for i, (_, meta) in enumerate(loaded):
-        kinds.setdefault(_policy_kind(meta), []).append(i)
+        kinds.setdefault(policy_kind(meta), []).append(i)
     noise = np.asarray(noise_levels, np.float32)
     T, K, E = spec.episode_length, len(noise), int(episodes_per_snapshot)
     per_snapshot: dict[int, list[dict]] = {}
