@@ -32,6 +32,9 @@ class PPOLagConfig:
     augmented observation; recordings draw a budget per episode and store the task's observation.
     stagger_resets: start envs at random points of their first episode (that episode is not counted), so
     episodes finish in every update rather than all together.
+    init_from: path of a policy snapshot to start the actor and observation normaliser from ("" = fresh);
+    a plain snapshot may start a Sauté run of the same task (`train.warm_start`). critic_warmup_updates:
+    the first N updates train only the critics (the actor stays as initialised; for warm starts).
     """
 
     num_envs: int = 16
@@ -74,6 +77,8 @@ class PPOLagConfig:
     schedule_end: float = 0.9
     episode_length: int = 1000
     stagger_resets: bool = True
+    init_from: str = ""
+    critic_warmup_updates: int = 0
 
 
 _PRESET_SIZES = {

@@ -14,6 +14,8 @@ PID step of lambda from the mean cost return of the episodes finished in this un
 cost limit (skipped if none finished); `update_epochs` x `num_minibatches` PPO steps on
 (A_r - lambda * A_c) / (1 + lambda); then the observation normaliser absorbs the unroll's observations
 (after the update, so behaviour and learner log-probs use the same statistics).
+A warm start (`init_from`, `train.warm_start`) begins with a snapshot's actor and normaliser, optionally
+with `critic_warmup_updates` updates in which the actor's gradients are zero (so Adam leaves it as loaded).
 The cost limit follows `cost_limit_schedule` from `cost_limit_start` to `cost_limit_end` over the window
 [schedule_start, schedule_end] (fractions of num_updates), e.g. DSRL's 150 -> 5 over epochs 200-1800 of 2000.
 """
@@ -45,6 +47,7 @@ from train.ppo_config import (PPOLagConfig, changed_env_options, config_from_arg
 from train.ppo_losses import PPOBatch, compute_gae, ppo_lagrangian_loss
 from train.pipeline import check_run_dir
 from train.snapshots import list_snapshots, save_snapshot
+from train.warm_start import load_warm_start
 
 
 class NextObsWrapper(Wrapper):
@@ -142,16 +145,23 @@ def make_trainer(env: Env, config: PPOLagConfig) -> Trainer:
                                 normalize_advantages=config.normalize_advantages, rescale=config.rescale)
     norm_of = lambda ts, x: nets.normalise(ts.norm, x, config.obs_clip)
 
+    # A warm start (config.init_from) replaces the fresh actor and normaliser; critics and Adam start fresh.
+    warm = load_warm_start(config.init_from, obs_size, act_size, config) if config.init_from else None
+
     def init(key: jax.Array) -> TrainState:
         key_params, key_env, key_stagger, key = jax.random.split(key, 4)
         params = networks.init(key_params)
+        norm = nets.normaliser_init(obs_size)
+        if warm is not None:
+            params = {**params, "actor": jax.tree.map(jnp.asarray, warm[0])}
+            norm = jax.tree.map(jnp.asarray, warm[1])
         env_state = wenv.reset(jax.random.split(key_env, config.num_envs))
         if config.stagger_resets:  # spread episode ends so every update sees some finished episodes
             steps = jax.random.randint(key_stagger, (config.num_envs,), 0, config.episode_length)
             env_state.info["steps"] = steps.astype(env_state.info["steps"].dtype)
         zeros = jnp.zeros((config.num_envs,), jnp.float32)
         valid = zeros if config.stagger_resets else jnp.ones_like(zeros)
-        return TrainState(params=params, opt_state=tx.init(params), norm=nets.normaliser_init(obs_size),
+        return TrainState(params=params, opt_state=tx.init(params), norm=norm,
                           pid=pid_init(config.lagrangian_init), env_state=env_state,
                           episodes=EpisodeAcc(zeros, zeros, valid), key=key, update=jnp.zeros((), jnp.int32))
 
@@ -179,6 +189,9 @@ def make_trainer(env: Env, config: PPOLagConfig) -> Trainer:
     def sgd_step(ts_fixed, carry, mb: PPOBatch):
         params, opt_state = carry
         (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, mb, ts_fixed.pid.lagrangian)
+        if config.critic_warmup_updates:  # zero actor gradients keep Adam's moments, and so the actor, at rest
+            still = (ts_fixed.update < config.critic_warmup_updates).astype(jnp.float32)
+            grads = {**grads, "actor": jax.tree.map(lambda g: g * (1.0 - still), grads["actor"])}
         updates, opt_state = tx.update(grads, opt_state, params)
         return (optax.apply_updates(params, updates), opt_state), metrics
 
@@ -305,6 +318,8 @@ def train_behaviour(task, out_dir, config: PPOLagConfig | None = None, seed: int
         optimiser, normaliser, multiplier, envs and key; orbax, replaced atomically). It must be empty or
         absent unless `resume`.
       config: hyperparameters (default: `task_config(task)`); episode_length is taken from the task.
+        `config.init_from` warm-starts the actor and normaliser from a snapshot (`train.warm_start`); a resumed
+        run takes them from its checkpoint instead.
       seed: PRNG seed; the run is a deterministic function of (task, config, seed) on one device.
       resume: continue the run in `out_dir` from its checkpoint (CheckpointError if that run had another task,
         seed, task options or config); a resumed run writes the same snapshots as one that never stopped.

@@ -1,0 +1,82 @@
+"""Warm starts of behaviour agents from a policy snapshot (`train.snapshots`).
+
+A run started with `init_from=<snapshot>` begins with that snapshot's actor (mean network and log-std) and
+observation normaliser instead of fresh ones; its critics and optimiser start fresh, since snapshots keep
+only what acts. `critic_warmup_updates` (a `PPOLagConfig` field) then lets the fresh critics learn the
+policy's values for a few updates before the actor moves: a fresh critic's advantages are noise, and PPO
+would spend its first updates undoing the snapshot.
+
+A plain snapshot can start a Sauté agent (`saute_budget_max > 0`, whose observation carries one more
+feature, the budget left, `envs.BudgetWrapper`): the first layer gets a zero row for the new feature, so the
+warm-started policy acts exactly as the snapshot did whatever its budget, and training teaches it to use the
+budget. This is the recipe for behaviour agents that sprint while budget lasts: train a fast unconstrained
+(or reckless Lagrangian) agent, then a Sauté agent from it. The new feature's normaliser statistics start
+at mean 0, variance 1.
+
+The normaliser's count is capped at one update's batch (num_envs x unroll_length): the statistics start as
+the snapshot's but follow the new run's observations within a few updates, as they would with a fresh
+normaliser.
+
+    actor, norm = load_warm_start(path, obs_size, action_size, config)   # ValueError names the file
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+
+import numpy as np
+
+from train.networks import Normaliser
+from train.snapshots import load_snapshot
+
+
+def _first_layer(mean_params: dict) -> str:
+    """Name of the first Dense layer of an actor's mean network ("Dense_0")."""
+    layers = sorted(mean_params["params"], key=lambda name: int(name.rsplit("_", 1)[-1]))
+    return layers[0]
+
+
+def load_warm_start(path: str | os.PathLike, obs_size: int, action_size: int, config) -> tuple[dict, Normaliser]:
+    """(actor params, Normaliser) of the snapshot at `path`, fitted to a run of `config` whose policy sees
+    `obs_size` features and acts with `action_size` (see the module docstring).
+
+    Raises ValueError naming the file and what differs when the snapshot cannot start this run: other hidden
+    sizes, activation or action size, or an observation size that is neither the run's nor one less than a
+    Sauté run's.
+    """
+    path = pathlib.Path(path)
+    if path.suffix not in (".npz", ".json"):
+        path = path.with_suffix(".npz")
+    if not path.with_suffix(".npz").is_file() or not path.with_suffix(".json").is_file():
+        raise ValueError(f"--init-from {path}: no snapshot there (want snapshot_<update>.npz with its .json "
+                         "sidecar, as a behaviour run writes them)")
+    arrays, meta = load_snapshot(path)
+    where = f"--init-from {path.with_suffix('.npz')}"
+    want = {"hidden_sizes": list(config.hidden_sizes), "activation": config.activation,
+            "action_size": int(action_size)}
+    for key, value in want.items():
+        if meta.get(key) != value:
+            raise ValueError(f"{where}: its {key} is {meta.get(key)!r}, this run's is {value!r}; a warm start "
+                             f"needs the same network (pass --ppo {key}=... to match, or another snapshot)")
+    saute = float(config.saute_budget_max) > 0
+    src_obs = int(meta["observation_size"])
+    if src_obs not in (obs_size, obs_size - 1) or (src_obs == obs_size - 1 and not saute):
+        raise ValueError(f"{where}: its policy sees {src_obs} observation features, this run's sees {obs_size}"
+                         + (" (a Sauté run may start from a plain snapshot of the same task: one feature fewer)"
+                            if saute else "") + "; is it a snapshot of another task?")
+    actor = {"mean": arrays["actor"]["mean"], "log_std": np.asarray(arrays["actor"]["log_std"], np.float32)}
+    norm = {k: np.asarray(v, np.float32) for k, v in arrays["obs_norm"].items()}
+    if src_obs == obs_size - 1:  # plain -> Sauté: the budget feature enters with zero weights
+        first = _first_layer(actor["mean"])
+        layer = dict(actor["mean"]["params"][first])
+        kernel = np.asarray(layer["kernel"])
+        layer["kernel"] = np.concatenate([kernel, np.zeros((1, kernel.shape[1]), kernel.dtype)], 0)
+        actor["mean"] = {"params": {**actor["mean"]["params"], first: layer}}
+        norm["mean"] = np.append(norm["mean"], np.float32(0.0))
+        norm["var"] = np.append(norm["var"], np.float32(1.0))
+    count = np.minimum(norm["count"], np.float32(config.num_envs * config.unroll_length))
+    return actor, Normaliser(mean=norm["mean"], var=norm["var"], count=np.asarray(count, np.float32))
+
+
+__all__ = ["load_warm_start"]
