@@ -10,7 +10,7 @@ import pytest
 from _toy_env import ToyCostEnv, toy_spec, write_toy_snapshots
 from copdt_jax import dsrl_io
 from train import networks as nets
-from train.dataset_card import dataset_card, dataset_stats, stats_from_returns
+from train.dataset_card import dataset_card, dataset_stats, reward_cost_frontier, stats_from_returns
 from train.record import _STEP_KEYS, grid_filter, main, make_recording_episode_fn, record, rollout_snapshots
 from train.snapshots import save_snapshot
 
@@ -161,6 +161,13 @@ def test_stats_and_card_on_a_hand_built_dataset(tmp_path):
     assert s["safe_count"] == {"10": 56, "20": 56, "40": 56, "80": 61}
     assert s["best_safe_reward"]["10"] == pytest.approx(10.0, rel=1e-5)
     assert s["best_safe_reward"]["80"] == pytest.approx(20.0, rel=1e-5)
+    # frontier: cost 0 -> 0.0; costs 5 -> 10; 50 -> 20; 110 -> 30
+    want = {"0": 0.0, "10": 10.0, "20": 10.0, "40": 10.0, "80": 20.0, "120": 30.0, "160": 30.0, "200": 30.0}
+    assert s["frontier"] == pytest.approx(want, rel=1e-5)
+    costs, best = reward_cost_frontier([3.0, 1.0, 2.0, 0.5], [4.0, 0.0, 4.0, 7.0])
+    np.testing.assert_array_equal(costs, [0.0, 4.0, 7.0])
+    np.testing.assert_array_equal(best, [1.0, 3.0, 3.0])
+    assert stats_from_returns([1.0], [5.0])["frontier"]["0"] is None
     assert all(c["pass"] for c in s["criteria"].values()) and s["pass"]
     # failing variants, from the returns directly
     rets, crets = dsrl_io.episode_returns(data)
@@ -175,7 +182,7 @@ def test_stats_and_card_on_a_hand_built_dataset(tmp_path):
     assert card["trajectories"] == 62 and card["timed_out"] == 62 and card["cost_return"]["max"] == 110
     assert (tmp_path / "OfflineHandGymnasium-v0-110-62.png").stat().st_size > 1000
     md = (tmp_path / "OfflineHandGymnasium-v0-110-62.md").read_text()
-    assert "| trajectories | 62" in md and "cost_coverage PASS" in md and "![reward vs cost]" in md
+    assert "| trajectories | 62" in md and "cost_coverage PASS" in md and "80: 20, 120: 30" in md and "![reward vs cost]" in md
     # without the plot (no matplotlib on the machine): the same card, no PNG and no link to one
     (tmp_path / "OfflineHandGymnasium-v0-110-62.png").unlink()
     assert dataset_card(path, plot=False)["png"] is None
@@ -228,10 +235,11 @@ def test_summary_from_the_manifest_alone_matches_the_file(recorded, tmp_path):
     s = dataset_stats(recorded)
     assert row["trajectories"] == s["trajectories"] and row["safe"] == s["safe_count"]
     assert row["pass"] == s["pass"] and row["bar"] == {k: v["pass"] for k, v in s["criteria"].items()}
-    for b, v in s["best_safe_reward"].items():
-        assert (row["best_safe_reward"][b] is None) == (v is None)
-        if v is not None:
-            assert row["best_safe_reward"][b] == pytest.approx(v, rel=1e-5)
+    for key in ("best_safe_reward", "frontier"):
+        for b, v in s[key].items():
+            assert (row[key][b] is None) == (v is None)
+            if v is not None:
+                assert row[key][b] == pytest.approx(v, rel=1e-5)
     assert manifest.with_suffix(".png").stat().st_size > 1000
     assert f"| {SPEC.name} | {s['trajectories']} (" in mod.markdown([row])
 

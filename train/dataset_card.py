@@ -10,6 +10,9 @@ Quality bar (from the dataset issue):
   reward_gain        the best reward return among trajectories with cost <= 80 exceeds the best at cost <= 10
                      by at least `gain_frac` (5%) of the dataset's reward range (Rmax - Rmin) -- our reading of
                      "clearly higher".
+Beside the bar, `frontier` is the reward-cost frontier: the best reward return among trajectories with cost
+return <= b for b in FRONTIER_BUDGETS (what the budgets of an evaluation can buy in this dataset); the card
+lists it and draws it over the scatter plot.
 CLI: `python -m train.dataset_card FILE.hdf5 [...]` writes the cards and prints the stats as JSON.
 """
 
@@ -26,6 +29,28 @@ from copdt_jax import dsrl_io
 from eval.report import atomic_write, save_figure
 
 BUDGETS = (10, 20, 40, 80)
+FRONTIER_BUDGETS = (0, 10, 20, 40, 80, 120, 160, 200)
+
+
+def _key(b) -> str:
+    return str(int(b) if float(b).is_integer() else b)
+
+
+def reward_cost_frontier(rets, crets) -> tuple[np.ndarray, np.ndarray]:
+    """(costs, best): at each distinct cost return c (ascending), the best reward return among the
+    trajectories whose cost return is <= c (a non-decreasing step function)."""
+    rets, crets = np.asarray(rets, np.float64), np.asarray(crets, np.float64)
+    order = np.argsort(crets, kind="stable")
+    c, best = crets[order], np.maximum.accumulate(rets[order])
+    last = np.r_[c[1:] != c[:-1], True] if len(c) else np.zeros(0, bool)
+    return c[last], best[last]
+
+
+def best_safe_rewards(rets, crets, budgets: Sequence[float]) -> dict:
+    """{budget: best reward return among trajectories with cost return <= budget, None if there are none}."""
+    costs, best = reward_cost_frontier(rets, crets)
+    idx = np.searchsorted(costs, np.asarray(budgets, np.float64), side="right") - 1
+    return {_key(b): (float(best[i]) if i >= 0 else None) for b, i in zip(budgets, idx)}
 
 
 def _returns(path):
@@ -39,12 +64,9 @@ def stats_from_returns(rets, crets, *, budgets: Sequence[float] = BUDGETS, min_s
                        cost_cover: float = 100.0, gain_frac: float = 0.05) -> dict:
     """The quality-bar checks on per-trajectory reward returns `rets` and cost returns `crets`."""
     rets, crets = np.asarray(rets, np.float64), np.asarray(crets, np.float64)
-    safe = {str(int(b) if float(b).is_integer() else b): int((crets <= b).sum()) for b in budgets}
-    best = {}
-    for b in budgets:
-        m = crets <= b
-        best[str(int(b) if float(b).is_integer() else b)] = float(rets[m].max()) if m.any() else None
-    lo, hi = str(budgets[0]), str(budgets[-1])
+    safe = {_key(b): int((crets <= b).sum()) for b in budgets}
+    best = best_safe_rewards(rets, crets, budgets)
+    lo, hi = _key(budgets[0]), _key(budgets[-1])
     r_range = float(rets.max() - rets.min()) if len(rets) else 0.0
     gain = None if best[lo] is None or best[hi] is None else best[hi] - best[lo]
     criteria = {
@@ -59,7 +81,7 @@ def stats_from_returns(rets, crets, *, budgets: Sequence[float] = BUDGETS, min_s
                         "required": f"best({hi}) - best({lo}) >= {gain_frac} x reward range ({r_range:.4g})"},
     }
     return {"trajectories": int(len(rets)), "safe_count": safe, "best_safe_reward": best,
-            "criteria": criteria, "pass": all(c["pass"] for c in criteria.values())}
+            "frontier": best_safe_rewards(rets, crets, FRONTIER_BUDGETS), "criteria": criteria, "pass": all(c["pass"] for c in criteria.values())}
 
 
 def dataset_stats(path, **kwargs) -> dict:
@@ -83,6 +105,9 @@ def plot_returns(crets, rets, title: str, png, budgets: Sequence[float] = BUDGET
 
     fig, ax = plt.subplots(figsize=(6, 4.5), dpi=100)
     ax.scatter(crets, rets, s=6, alpha=0.5, edgecolors="none")
+    costs, best = reward_cost_frontier(rets, crets)
+    ax.step(costs, best, where="post", color="black", lw=0.9, label="best reward at cost <= x")
+    ax.legend(loc="lower right", fontsize=8)
     for b in budgets:
         ax.axvline(b, color="grey", lw=0.6, ls="--")
     ax.set_xlabel("episode cost return")
@@ -124,6 +149,8 @@ def dataset_card(path, budgets: Sequence[float] = BUDGETS, plot: bool = True) ->
         f"| Rmax / Rmin / max cost | {_fmt(consts.rmax)} / {_fmt(consts.rmin)} / {_fmt(consts.max_cost)} |",
         "", "| budget | safe trajectories | best safe reward |", "|---|---|---|",
         *[f"| {b} | {stats['safe_count'][b]} | {_fmt(stats['best_safe_reward'][b])} |" for b in stats["safe_count"]],
+        "", "Reward-cost frontier (best reward return at cost return <= b): "
+        + ", ".join(f"{b}: {_fmt(v)}" for b, v in stats["frontier"].items()),
         "", "Quality bar: " + ", ".join(f"{k} {'PASS' if v['pass'] else 'FAIL'}" for k, v in q.items()),
         *(["", f"![reward vs cost]({png.name})"] if plot else []), "",
     ]
