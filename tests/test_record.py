@@ -182,7 +182,8 @@ def test_stats_and_card_on_a_hand_built_dataset(tmp_path):
     assert card["trajectories"] == 62 and card["timed_out"] == 62 and card["cost_return"]["max"] == 110
     assert (tmp_path / "OfflineHandGymnasium-v0-110-62.png").stat().st_size > 1000
     md = (tmp_path / "OfflineHandGymnasium-v0-110-62.md").read_text()
-    assert "| trajectories | 62" in md and "cost_coverage PASS" in md and "80: 20, 120: 30" in md and "![reward vs cost]" in md
+    assert "| trajectories | 62" in md and "cost_coverage PASS" in md and "![reward vs cost]" in md
+    assert "80: 20, 120: 30" in md  # the frontier line
     # without the plot (no matplotlib on the machine): the same card, no PNG and no link to one
     (tmp_path / "OfflineHandGymnasium-v0-110-62.png").unlink()
     assert dataset_card(path, plot=False)["png"] is None

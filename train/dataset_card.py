@@ -46,9 +46,10 @@ def reward_cost_frontier(rets, crets) -> tuple[np.ndarray, np.ndarray]:
     return c[last], best[last]
 
 
-def best_safe_rewards(rets, crets, budgets: Sequence[float]) -> dict:
-    """{budget: best reward return among trajectories with cost return <= budget, None if there are none}."""
-    costs, best = reward_cost_frontier(rets, crets)
+def best_safe_rewards(rets, crets, budgets: Sequence[float], frontier=None) -> dict:
+    """{budget: best reward return among trajectories with cost return <= budget, None if there are none};
+    `frontier`: `reward_cost_frontier(rets, crets)` if already computed."""
+    costs, best = reward_cost_frontier(rets, crets) if frontier is None else frontier
     idx = np.searchsorted(costs, np.asarray(budgets, np.float64), side="right") - 1
     return {_key(b): (float(best[i]) if i >= 0 else None) for b, i in zip(budgets, idx)}
 
@@ -65,7 +66,8 @@ def stats_from_returns(rets, crets, *, budgets: Sequence[float] = BUDGETS, min_s
     """The quality-bar checks on per-trajectory reward returns `rets` and cost returns `crets`."""
     rets, crets = np.asarray(rets, np.float64), np.asarray(crets, np.float64)
     safe = {_key(b): int((crets <= b).sum()) for b in budgets}
-    best = best_safe_rewards(rets, crets, budgets)
+    frontier = reward_cost_frontier(rets, crets)
+    best = best_safe_rewards(rets, crets, budgets, frontier)
     lo, hi = _key(budgets[0]), _key(budgets[-1])
     r_range = float(rets.max() - rets.min()) if len(rets) else 0.0
     gain = None if best[lo] is None or best[hi] is None else best[hi] - best[lo]
@@ -81,7 +83,8 @@ def stats_from_returns(rets, crets, *, budgets: Sequence[float] = BUDGETS, min_s
                         "required": f"best({hi}) - best({lo}) >= {gain_frac} x reward range ({r_range:.4g})"},
     }
     return {"trajectories": int(len(rets)), "safe_count": safe, "best_safe_reward": best,
-            "frontier": best_safe_rewards(rets, crets, FRONTIER_BUDGETS), "criteria": criteria, "pass": all(c["pass"] for c in criteria.values())}
+            "frontier": best_safe_rewards(rets, crets, FRONTIER_BUDGETS, frontier), "criteria": criteria,
+            "pass": all(c["pass"] for c in criteria.values())}
 
 
 def dataset_stats(path, **kwargs) -> dict:

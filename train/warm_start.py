@@ -33,8 +33,7 @@ from train.snapshots import load_snapshot
 
 def _first_layer(mean_params: dict) -> str:
     """Name of the first Dense layer of an actor's mean network ("Dense_0")."""
-    layers = sorted(mean_params["params"], key=lambda name: int(name.rsplit("_", 1)[-1]))
-    return layers[0]
+    return min(mean_params["params"], key=lambda name: int(name.rsplit("_", 1)[-1]))
 
 
 def load_warm_start(path: str | os.PathLike, obs_size: int, action_size: int, config) -> tuple[dict, Normaliser]:
