@@ -7,6 +7,7 @@ import jax
 import numpy as np
 import pytest
 
+from _scripts import load_benchmark
 from _toy_env import ToyCostEnv, toy_spec, write_toy_snapshots
 from copdt_jax import dsrl_io
 from train import networks as nets
@@ -215,14 +216,7 @@ def test_copdt_passes_options_first_arguments_to_the_recording_commands(tmp_path
 
 
 def _summarize_records_module():
-    import importlib.util
-    import pathlib
-
-    script = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "summarize_records.py"
-    spec = importlib.util.spec_from_file_location("summarize_records", script)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("summarize_records")
 
 
 def test_summary_from_the_manifest_alone_matches_the_file(recorded, tmp_path):

@@ -1,18 +1,14 @@
 """benchmarks/slim_wheels.py: test data leaves the wheel and its RECORD, everything else stays byte for byte."""
-import importlib.util
 import json
-import pathlib
 import zipfile
 
 import pytest
 
+from _scripts import load_benchmark
+
 
 def _module():
-    script = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "slim_wheels.py"
-    spec = importlib.util.spec_from_file_location("slim_wheels", script)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("slim_wheels")
 
 
 MEMBERS = {
