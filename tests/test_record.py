@@ -215,15 +215,11 @@ def test_copdt_passes_options_first_arguments_to_the_recording_commands(tmp_path
     assert json.loads(capsys.readouterr().out)["trajectories"] == 62
 
 
-def _summarize_records_module():
-    return load_benchmark("summarize_records")
-
-
 def test_summary_from_the_manifest_alone_matches_the_file(recorded, tmp_path):
     """benchmarks/summarize_records.py reads a recording's manifest (no HDF5) and gets the file's stats."""
     import shutil
 
-    mod = _summarize_records_module()
+    mod = load_benchmark("summarize_records")
     manifest = tmp_path / recorded.with_suffix(".json").name  # the manifest without its HDF5 beside it
     shutil.copy(recorded.with_suffix(".json"), manifest)
     row = mod.summarize(manifest, None, plots=True)
@@ -242,7 +238,7 @@ def test_summary_from_the_manifest_alone_matches_the_file(recorded, tmp_path):
 def test_summary_reports_every_pooled_behaviour_run(tmp_path):
     """A recording pooled from two runs (one where the manifest says, one moved under --runs, one lost) gets
     each run's training figures and their sums: hand-made metrics.jsonl files, hand-summed."""
-    mod = _summarize_records_module()
+    mod = load_benchmark("summarize_records")
 
     def run(d, num_envs, rows):
         d.mkdir(parents=True)

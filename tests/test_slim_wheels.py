@@ -7,10 +7,6 @@ import pytest
 from _scripts import load_benchmark
 
 
-def _module():
-    return load_benchmark("slim_wheels")
-
-
 MEMBERS = {
     "pkg/__init__.py": b"x = 1\n",
     "pkg/_src/solver.py": b"def solve(): pass\n",
@@ -31,7 +27,7 @@ def _write_wheel(path):
 
 
 def test_strips_test_data_members_and_their_record_lines(tmp_path, capsys):
-    mod = _module()
+    mod = load_benchmark("slim_wheels")
     wheel = tmp_path / "pkg-1.0-py3-none-any.whl"
     _write_wheel(wheel)
     plain = tmp_path / "other-1.0-py3-none-any.whl"
@@ -57,7 +53,7 @@ def test_strips_test_data_members_and_their_record_lines(tmp_path, capsys):
 
 
 def test_refuses_a_file_that_is_not_a_wheel_and_leaves_it(tmp_path):
-    mod = _module()
+    mod = load_benchmark("slim_wheels")
     bad = tmp_path / "broken-1.0-py3-none-any.whl"
     bad.write_bytes(b"not a zip")
     with pytest.raises(SystemExit, match="broken-1.0-py3-none-any.whl is not a wheel"):
