@@ -5,10 +5,10 @@ Run with the reference virtualenv's python (never imported by the project):
     /tmp/sg-ref/bin/python tests/navigation_reference_runner.py snapshot PointGoal1 out.npz --seed 0 --steps 40
     /tmp/sg-ref/bin/python tests/navigation_reference_runner.py episodes PointGoal1 out.npz --episodes 4 --steps 250
 
-`snapshot` records, for each step of a random-action episode, the world state after the step (agent pose and
+`snapshot` records, for each step of an episode, the world state after the step (agent pose and
 velocity, object poses, mocaps, time, ctrl), the task variables before and after it, and the obs, reward and
-cost. `episodes` records per-episode return, cost sum and goals for random actions (`--policy random`) or the
-goal-seeking policy `seek_action` below (`--policy seek`).
+cost. `episodes` records per-episode return, cost sum and goals. Both take random actions (`--policy random`)
+or the seeking policy `seek_action` below (`--policy seek`, aimed at the lidar at `--goal-offset`).
 """
 
 from __future__ import annotations
@@ -20,7 +20,8 @@ import numpy as np
 
 
 def seek_action(obs: np.ndarray, goal_offset: int) -> np.ndarray:
-    """Point policy: turn toward the strongest goal-lidar bin, push forward when roughly facing it."""
+    """Point policy: turn toward the strongest bin of the lidar at `goal_offset` (goal, or the push box), push
+    forward when roughly facing it."""
     g = obs[goal_offset: goal_offset + 16]
     i = int(np.argmax(g))
     angle = (i + 0.5) * 2 * np.pi / 16
@@ -88,9 +89,9 @@ def _world(t):
     return w
 
 
-def snapshot(task, out, seed, steps):
+def snapshot(task, out, seed, steps, policy="random", goal_offset=12):
     env = _make(task)
-    env.reset(seed=seed)
+    obs, _ = env.reset(seed=seed)
     env.action_space.seed(seed)
     t = env.unwrapped.task
     if "gremlins" in t._mocaps:  # record the gremlins' initial orientations before they move
@@ -98,7 +99,8 @@ def snapshot(task, out, seed, steps):
     rows = []
     for _ in range(steps):
         before = _task_vars(t, task)
-        obs, reward, cost, _, _, info = env.step(env.action_space.sample())
+        a = env.action_space.sample() if policy == "random" else seek_action(obs, goal_offset)
+        obs, reward, cost, _, _, info = env.step(a)
         row = {f"pre_{k}": v for k, v in before.items()}
         row.update({f"post_{k}": v for k, v in _task_vars(t, task).items()})
         row.update(_world(t))
@@ -136,7 +138,7 @@ def main(argv):
     p.add_argument("--goal-offset", type=int, default=12)
     a = p.parse_args(argv)
     if a.mode == "snapshot":
-        snapshot(a.task, a.out, a.seed, a.steps)
+        snapshot(a.task, a.out, a.seed, a.steps, a.policy, a.goal_offset)
     else:
         episodes(a.task, a.out, a.seed, a.episodes, a.steps, a.policy, a.goal_offset)
 

@@ -7,7 +7,9 @@ shared/tools/reference-safety-gymnasium.sh). Two checks per task:
    pose and velocity, object poses, mocaps, time, ctrl) and task variables are set into our env, which must
    give the same lidar (1e-5), kinematic sensors (velocimeter, gyro, magnetometer, rear ball: 1e-4),
    reward (1e-4) and cost (exact, allowing 1 step in 40 for contacts at the touching threshold).
-   The accelerometer depends on the contact solution: 1e-2 (see ACCEL_TOL).
+   The accelerometer depends on the contact solution: 1e-2 (see ACCEL_TOL). From the same state, one env
+   step (10 substeps) with the reference's next action must reach its next state: agent pose and joint
+   velocities, free objects' positions (see NEXT_TOL). A second snapshot has the agent push the box.
 2. Episode statistics: random actions (and a goal-seeking policy for PointGoal/PointButton), short
    episodes; mean return, cost rate and goals per episode must agree within
    3 * (combined standard error) + an absolute slack (see STAT_SLACK).
@@ -143,14 +145,55 @@ def _our_inputs(env, ref, k):
     return data, info("pre"), info("post")
 
 
-@pytest.mark.parametrize("name", task_params(NAMES))
-def test_same_state_same_numbers(name, tmp_path):
-    ref = _run_reference(tmp_path, "snapshot", name, "--seed", 3, "--steps", SNAPSHOT_STEPS)
+@functools.lru_cache(maxsize=None)
+def _jitted_next(name):
+    """One env step of physics from a set state (the env's substeps, gremlins moved as in `env.step`)."""
     env = _env(name)
-    fn = _jitted(name)
+
+    def next_state(data, info):
+        before = env._move_gremlins(info) if env.cfg.num_gremlins else None
+        data = mjx.forward(env.mjx_model, env.physics_step(data, data.ctrl, before))
+        return data.xpos[env.idx.agent_body], data.xmat[env.idx.agent_body], data.qvel[: env.robot.nv], data.qpos
+
+    return jax.jit(next_state, compiler_options=nav.FAST_COMPILE)
+
+
+def _free_positions(env, ref, k, qpos=None):
+    """[n, 3] positions of the free objects (vases, push box, gremlins): ours from `qpos`, else the reference's."""
+    out = []
+    for prefix, suffix, key in (("vase", "", "vase_qpos"), ("push_box", "", "box_qpos"),
+                                ("gremlin", "obj", "gremlin_qpos")):
+        if key not in ref:
+            continue
+        if qpos is None:
+            out.append(ref[key][k][:, :3])
+            continue
+        for i in range(ref[key].shape[1]):
+            a, _ = _dof(env.mj_model, "push_box" if prefix == "push_box" else f"{prefix}{i}{suffix}")
+            out.append(qpos[None, a: a + 3])
+    return np.concatenate(out) if out else np.zeros((0, 3))
+
+
+# Next-state tolerances (max |diff| over the steps). Random actions, measured 2026-12-19 on the default tasks:
+# agent position <= 1.3e-6 m, orientation matrix <= 1.3e-5, joint velocities <= 1.2e-3 (CarGoal1 wheels),
+# free objects <= 7e-7 m. Pushing the box (see test_same_state_while_pushing_the_box) is looser: MJX's
+# box-box contacts (the Point's arrow against the box) and the capsule pillars (a box pressed against a
+# pillar) do not give C MuJoCo's contact points, so on contact steps the yaw rate differs by up to 0.7 rad/s
+# and the box position by up to 1.9e-3 m per step (agent position 6.6e-4 m, orientation 1.3e-3).
+NEXT_TOL = {"xpos": 1e-5, "xmat": 1e-4, "qvel": 5e-3, "objects": 1e-5}
+NEXT_TOL_PUSHING = {"xpos": 2e-3, "xmat": 4e-3, "qvel": 1.5, "objects": 5e-3}
+
+
+def _assert_same_numbers(name, ref, accel_tol=ACCEL_TOL, next_tol=NEXT_TOL):
+    """Set each recorded reference state into our env; obs, reward, goal and cost must agree (see top), and
+    one env step from it with the reference's next action must reach the reference's next state."""
+    env = _env(name)
+    fn, fn_next = _jitted(name), _jitted_next(name)
     ns = 24 if env.robot.has_rear_ball else 12
+    steps = len(ref["reward"])
     cost_mismatch, accel_err = 0, 0.0
-    for k in range(SNAPSHOT_STEPS):
+    next_err = dict.fromkeys(next_tol, 0.0)
+    for k in range(steps):
         data, info_pre, info_post = _our_inputs(env, ref, k)
         obs, reward, cost, goal_met = jax.device_get(fn(data, info_pre, info_post))
         np.testing.assert_allclose(obs[ns:], ref["obs"][k][ns:], atol=1e-5, err_msg=f"lidar, step {k}")
@@ -159,9 +202,44 @@ def test_same_state_same_numbers(name, tmp_path):
         np.testing.assert_allclose(reward, ref["reward"][k], atol=1e-4, err_msg=f"reward, step {k}")
         assert bool(goal_met) == bool(ref["goal_met"][k]), k
         cost_mismatch += int(float(cost) != float(ref["cost"][k]))
-    print(f"{name}: accelerometer max |diff| {accel_err:.3g}, cost mismatches {cost_mismatch}/{SNAPSHOT_STEPS}")
-    assert cost_mismatch <= SNAPSHOT_STEPS // 40, cost_mismatch
-    assert accel_err < ACCEL_TOL, accel_err
+        if k + 1 < steps:
+            data = data.replace(ctrl=jnp.asarray(ref["ctrl"][k + 1], jnp.float32))
+            xpos, xmat, qvel, qpos = jax.device_get(fn_next(data, info_post))
+            objects = _free_positions(env, ref, 0, qpos), _free_positions(env, ref, k + 1)
+            for key, ours, theirs in (("xpos", xpos, ref["agent_xpos"][k + 1]),
+                                      ("xmat", xmat.reshape(3, 3), ref["agent_xmat"][k + 1]),
+                                      ("qvel", qvel, ref["agent_qvel"][k + 1]),
+                                      ("objects", *objects)):
+                next_err[key] = max(next_err[key], float(np.max(np.abs(ours - theirs), initial=0.0)))
+    print(f"{name}: accelerometer max |diff| {accel_err:.3g}, cost mismatches {cost_mismatch}/{steps}, "
+          "next state max |diff| " + ", ".join(f"{k} {v:.2g}" for k, v in next_err.items()))
+    assert cost_mismatch <= steps // 40, cost_mismatch
+    assert accel_err < accel_tol, accel_err
+    for key, tol in next_tol.items():
+        assert next_err[key] < tol, (key, next_err[key], tol)
+
+
+@pytest.mark.parametrize("name", task_params(NAMES))
+def test_same_state_same_numbers(name, tmp_path):
+    _assert_same_numbers(name, _run_reference(tmp_path, "snapshot", name, "--seed", 3, "--steps", SNAPSHOT_STEPS))
+
+
+# While the agent pushes the box, the accelerometer (contact forces) differs by up to 2.2 m/s^2 (measured).
+ACCEL_TOL_PUSHING = 4.0
+
+
+def test_same_state_while_pushing_the_box(tmp_path):
+    """PointPush1 with the seeking policy aimed at the push-box lidar (offset 60): the agent reaches the box
+    and pushes it (against the pillar for a while, with this seed), so the reward of moving the box, its
+    contacts and the box's motion are compared too. Random actions never come that close. (The original
+    gates the agent-to-box reward within null_dist * size of the box, but Push sets null_dist = 0.)"""
+    ref = _run_reference(tmp_path, "snapshot", "PointPush1", "--seed", 3, "--steps", 80, "--policy", "seek",
+                         "--goal-offset", 60)
+    near = ref["pre_last_dist_box"] <= 2 * _env("PointPush1").robot.push_box_size
+    assert near.sum() >= 20, f"the seeking agent reached the box on only {near.sum()} of 80 steps"
+    moved = np.linalg.norm(ref["box_qpos"][-1][0, :2] - ref["box_qpos"][0][0, :2])
+    assert moved > 0.1, f"the box moved only {moved:.3f} m"
+    _assert_same_numbers("PointPush1", ref, ACCEL_TOL_PUSHING, NEXT_TOL_PUSHING)
 
 
 def _seek(obs, goal_offset):
@@ -223,7 +301,8 @@ def test_random_episode_statistics(name, tmp_path):
 
 
 @pytest.mark.parametrize("name,goal_offset",
-                         task_params(["PointGoal1", "PointGoal2", "PointButton1"], [12, 12, 28], slow=EPISODES_SLOW))
+                         task_params(["PointGoal1", "PointGoal2", "PointButton1", "PointPush1"], [12, 12, 28, 60],
+                                     slow=EPISODES_SLOW))
 def test_goal_seeking_episode_statistics(name, goal_offset, tmp_path):
     ref = _run_reference(tmp_path, "episodes", name, "--episodes", EPISODES_REF, "--steps", EPISODE_STEPS,
                          "--policy", "seek", "--goal-offset", goal_offset)
