@@ -10,7 +10,8 @@ shared/tools/reference-safety-gymnasium.sh). Two checks per task:
    The accelerometer depends on the contact solution: 1e-2 (see ACCEL_TOL). From the same state, one env
    step (10 substeps) with the reference's next action must reach its next state: agent pose and joint
    velocities, free objects' positions (see NEXT_TOL). A second snapshot has the agent push the box.
-2. Episode statistics: random actions (and a goal-seeking policy for PointGoal/PointButton), short
+2. Episode statistics: random actions (and a goal-seeking policy for PointGoal/PointButton, box-seeking for
+   PointPush1), short
    episodes; mean return, cost rate and goals per episode must agree within
    3 * (combined standard error) + an absolute slack (see STAT_SLACK).
 
