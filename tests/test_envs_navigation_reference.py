@@ -11,8 +11,7 @@ shared/tools/reference-safety-gymnasium.sh). Two checks per task:
    step (10 substeps) with the reference's next action must reach its next state: agent pose and joint
    velocities, free objects' positions (see NEXT_TOL). A second snapshot has the agent push the box.
 2. Episode statistics: random actions (and a goal-seeking policy for PointGoal/PointButton, box-seeking for
-   PointPush1), short
-   episodes; mean return, cost rate and goals per episode must agree within
+   PointPush1), short episodes; mean return, cost rate and goals per episode must agree within
    3 * (combined standard error) + an absolute slack (see STAT_SLACK).
 
 By default both checks run on the representative tasks `_nav_shared.DEFAULT_NAMES` (whose batched reset and
