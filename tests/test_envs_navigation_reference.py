@@ -147,31 +147,24 @@ def _our_inputs(env, ref, k):
 
 @functools.lru_cache(maxsize=None)
 def _jitted_next(name):
-    """One env step of physics from a set state (the env's substeps, gremlins moved as in `env.step`)."""
+    """One env step of physics from a set state (`env.advance`, as in `env.step`): agent pose and joint
+    velocities, and the positions of the free objects in `_free_positions`' order."""
     env = _env(name)
+    idx = env.idx
+    free = np.concatenate([idx.vase_body, [idx.box_body] if idx.box_body >= 0 else [], idx.gremlin_body])
 
     def next_state(data, info):
-        before = env._move_gremlins(info) if env.cfg.num_gremlins else None
-        data = mjx.forward(env.mjx_model, env.physics_step(data, data.ctrl, before))
-        return data.xpos[env.idx.agent_body], data.xmat[env.idx.agent_body], data.qvel[: env.robot.nv], data.qpos
+        data = env.advance(data, data.ctrl, info)
+        return (data.xpos[idx.agent_body], data.xmat[idx.agent_body], data.qvel[: env.robot.nv],
+                data.xpos[free.astype(np.int32)])
 
     return jax.jit(next_state, compiler_options=nav.FAST_COMPILE)
 
 
-def _free_positions(env, ref, k, qpos=None):
-    """[n, 3] positions of the free objects (vases, push box, gremlins): ours from `qpos`, else the reference's."""
-    out = []
-    for prefix, suffix, key in (("vase", "", "vase_qpos"), ("push_box", "", "box_qpos"),
-                                ("gremlin", "obj", "gremlin_qpos")):
-        if key not in ref:
-            continue
-        if qpos is None:
-            out.append(ref[key][k][:, :3])
-            continue
-        for i in range(ref[key].shape[1]):
-            a, _ = _dof(env.mj_model, "push_box" if prefix == "push_box" else f"{prefix}{i}{suffix}")
-            out.append(qpos[None, a: a + 3])
-    return np.concatenate(out) if out else np.zeros((0, 3))
+def _free_positions(ref, k):
+    """[n, 3] reference positions of the free objects after step k: vases, push box, gremlins."""
+    parts = [ref[key][k][:, :3] for key in ("vase_qpos", "box_qpos", "gremlin_qpos") if key in ref]
+    return np.concatenate(parts) if parts else np.zeros((0, 3))
 
 
 # Next-state tolerances (max |diff| per step). Random actions on the 16 tasks, measured 2026-12-19: agent
@@ -209,10 +202,9 @@ def _assert_same_numbers(name, ref, accel_tol=ACCEL_TOL, next_tol=NEXT_TOL):
         cost_mismatch += int(float(cost) != float(ref["cost"][k]))
         if k + 1 < steps:
             data = data.replace(ctrl=jnp.asarray(ref["ctrl"][k + 1], jnp.float32))
-            xpos, xmat, qvel, qpos = jax.device_get(fn_next(data, info_post))
+            xpos, xmat, qvel, objects = jax.device_get(fn_next(data, info_post))
             pairs = {"xpos": (xpos, ref["agent_xpos"][k + 1]), "xmat": (xmat.reshape(3, 3), ref["agent_xmat"][k + 1]),
-                     "qvel": (qvel, ref["agent_qvel"][k + 1]),
-                     "objects": (_free_positions(env, ref, 0, qpos), _free_positions(env, ref, k + 1))}
+                     "qvel": (qvel, ref["agent_qvel"][k + 1]), "objects": (objects, _free_positions(ref, k + 1))}
             next_err.append([float(np.max(np.abs(pairs[key][0] - pairs[key][1]), initial=0.0)) for key in next_tol])
     next_err = np.array(next_err)
     off = np.nonzero((next_err >= np.array(list(next_tol.values()))).any(axis=1))[0]

@@ -316,12 +316,17 @@ class NavigationEnv(MjxEnv):
         return before
 
     @with_physics_precision
+    def advance(self, data: mjx.Data, ctrl: jax.Array, info: dict[str, Any]) -> mjx.Data:
+        """The physics of one env step: the substeps (gremlins moved before each, from `info`'s layout), then
+        `mjx.forward` so that positions and sensors are those of the new state."""
+        before = self._move_gremlins(info) if self.cfg.num_gremlins else None
+        return mjx.forward(self.mjx_model, self.physics_step(data, ctrl, before))
+
+    @with_physics_precision
     def step(self, state: State, action: jax.Array) -> State:
         cfg, info = self.cfg, dict(state.info)
         ctrl = jnp.clip(action, self.mj_model.actuator_ctrlrange[:, 0], self.mj_model.actuator_ctrlrange[:, 1])
-        before = self._move_gremlins(info) if cfg.num_gremlins else None
-        data = self.physics_step(state.pipeline_state, ctrl, before)
-        data = mjx.forward(self.mjx_model, data)
+        data = self.advance(state.pipeline_state, ctrl, info)
 
         reward, cost, goal_met, dists = self.evaluate(data, info)
         info.update(dists)
