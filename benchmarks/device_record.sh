@@ -6,7 +6,7 @@
 # preset; PPO_ARGS overrides for every task, e.g. PPO_ARGS="--ppo num_updates=300 --ppo snapshot_every=10",
 # and `TASK@FIELD=VALUE+FIELD=VALUE` overrides for one task, applied after PPO_ARGS) and is stopped at
 # TIME_LIMIT seconds if still running (it stops itself with a checkpoint ~90 s before; RESUME=1 makes a
-# later call continue the runs it finds in runs/behaviour/); then record_all.py --skip-train records the snapshots it wrote
+# later call continue the runs it finds in $RUNS, default runs/behaviour/); then record_all.py --skip-train records the snapshots it wrote
 # (recording options in REC_ARGS, e.g. REC_ARGS="--episodes-per-snapshot 10 --no-plot"). At DEADLINE seconds
 # after the start, whatever still runs is stopped and everything is packed, so that the device call returns
 # within its limit.
@@ -15,12 +15,17 @@
 # stats (no HDF5: the datasets regenerate from the snapshots with `python benchmarks/record_all.py --tasks T
 # --skip-train`); checkpoints.tar.gz(.part-*) with the checkpoint/ of any run cut off before its last update
 # (what RESUME=1 continues; it unpacks over records.tar.gz's runs/behaviour); logs.tar.gz, one log per task.
+# RUNS=DIR and DATA=DIR (default data/gpu) put the runs and recordings elsewhere, e.g. a second call on the
+# warm machine whose runs warm-start from the first call's (init_from=runs/behaviour/...) under the same names.
 set -u
 OUT=${OUT:-.}
 TIME_LIMIT=${TIME_LIMIT:-480}
 DEADLINE=${DEADLINE:-570}
+RUNS=${RUNS:-runs/behaviour}   # where the runs go (a second call on a warm machine can keep the first call's apart)
+DATA=${DATA:-data/gpu}
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
 start=$(date +%s)
+rm -f /tmp/records.tar.gz /tmp/checkpoints.tar.gz  # a warm machine keeps an earlier call's
 # Fail in seconds, not after the first compiled chunk, when a package is missing (behaviour training
 # checkpoints with orbax; the GPU image provides it, the carried wheels provide MuJoCo, MJX and brax).
 python -c "import orbax.checkpoint, mujoco.mjx, brax, flax, optax, h5py" || {
@@ -40,12 +45,12 @@ for arg in "$@"; do
     # shellcheck disable=SC2086  # PPO_ARGS / REC_ARGS are word lists
     # --time-limit stops cleanly with a checkpoint ~90 s before TIME_LIMIT (start-up + the last chunk);
     # timeout is the backstop. RESUME=1 continues runs carried in runs/behaviour/ from an earlier call.
-    timeout "$TIME_LIMIT" python benchmarks/record_all.py --tasks "$t" --runs runs/behaviour --skip-record \
+    timeout "$TIME_LIMIT" python benchmarks/record_all.py --tasks "$t" --runs "$RUNS" --skip-record \
       --time-limit "$(( TIME_LIMIT > 180 ? TIME_LIMIT - 90 : TIME_LIMIT / 2 ))" ${RESUME:+--resume} \
       ${PPO_ARGS:-} "${task_args[@]}"
     echo "[$t] training exit status $? after $(( $(date +%s) - t0 )) s (124: cut off at TIME_LIMIT)"
     # shellcheck disable=SC2086
-    python benchmarks/record_all.py --tasks "$t" --out "data/gpu/$t" --runs runs/behaviour --skip-train \
+    python benchmarks/record_all.py --tasks "$t" --out "$DATA/$t" --runs "$RUNS" --skip-train \
       ${REC_ARGS:-}
     echo "[$t] recording exit status $? (0: the quality bar passed, 1: it did not)"
     echo "[$t] wall $(( $(date +%s) - t0 )) s"
@@ -69,10 +74,10 @@ nvidia-smi --query-gpu=name,memory.used --format=csv 2>/dev/null
 tar czf "$OUT/logs.tar.gz" logs
 # A finished run's checkpoint/ (tens of MB at 1,024 envs) is of no further use; an unfinished one's comes
 # back so that a later call can carry it and continue with RESUME=1.
-python - <<'PY'
-import json, pathlib, shutil
+RUNS=$RUNS python - <<'PY'
+import json, os, pathlib, shutil
 from train.snapshots import snapshot_name
-for ck in pathlib.Path("runs/behaviour").glob("*/*/checkpoint"):
+for ck in pathlib.Path(os.environ["RUNS"]).glob("*/*/checkpoint"):
     total = json.loads((ck.parent / "config.json").read_text())["config"]["num_updates"]
     if (ck.parent / f"{snapshot_name(total)}.npz").exists():  # the last update's snapshot: finished
         shutil.rmtree(ck)
@@ -81,8 +86,8 @@ for ck in pathlib.Path("runs/behaviour").glob("*/*/checkpoint"):
 PY
 # Snapshots, metrics and cards first and apart from the checkpoints, so that large checkpoints (several cut-off
 # runs) can never crowd the records out of what comes back.
-tar czf /tmp/records.tar.gz --exclude='*.hdf5' --exclude=checkpoint runs/behaviour data/gpu 2>/dev/null
-ckpts=$(find runs/behaviour -mindepth 3 -maxdepth 3 -type d -name checkpoint 2>/dev/null)
+tar czf /tmp/records.tar.gz --exclude='*.hdf5' --exclude=checkpoint "$RUNS" "$DATA" 2>/dev/null
+ckpts=$(find "$RUNS" -mindepth 3 -maxdepth 3 -type d -name checkpoint 2>/dev/null)
 [ -n "$ckpts" ] && tar czf /tmp/checkpoints.tar.gz $ckpts
 for f in records checkpoints; do
   [ -f "/tmp/$f.tar.gz" ] || continue
