@@ -14,7 +14,7 @@
 # `cat records.tar.gz.part-* | tar xz`) with every task's snapshots, metrics, dataset card, manifest and
 # stats (no HDF5: the datasets regenerate from the snapshots with `python benchmarks/record_all.py --tasks T
 # --skip-train`); checkpoints.tar.gz(.part-*) with the checkpoint/ of any run cut off before its last update
-# (what RESUME=1 continues; it unpacks over records.tar.gz's runs/behaviour); logs.tar.gz, one log per task.
+# (what RESUME=1 continues; it unpacks over records.tar.gz's $RUNS); logs.tar.gz, one log per task.
 # RUNS=DIR and DATA=DIR (default data/gpu) put the runs and recordings elsewhere, e.g. a second call on the
 # warm machine whose runs warm-start from the first call's (init_from=runs/behaviour/...) under the same names.
 set -u
@@ -44,7 +44,7 @@ for arg in "$@"; do
     # Training under TIME_LIMIT (a cut-off run keeps the snapshots it has written), then the recording.
     # shellcheck disable=SC2086  # PPO_ARGS / REC_ARGS are word lists
     # --time-limit stops cleanly with a checkpoint ~90 s before TIME_LIMIT (start-up + the last chunk);
-    # timeout is the backstop. RESUME=1 continues runs carried in runs/behaviour/ from an earlier call.
+    # timeout is the backstop. RESUME=1 continues runs carried in $RUNS from an earlier call.
     timeout "$TIME_LIMIT" python benchmarks/record_all.py --tasks "$t" --runs "$RUNS" --skip-record \
       --time-limit "$(( TIME_LIMIT > 180 ? TIME_LIMIT - 90 : TIME_LIMIT / 2 ))" ${RESUME:+--resume} \
       ${PPO_ARGS:-} "${task_args[@]}"
