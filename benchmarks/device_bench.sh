@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The GPU-box benchmark set of the closing notes, one command (device tool: run from the repository root with
 # the wheels of .whl (or .whl-env, without orbax/tensorstore/h5py, enough for env and solver) installed, see
-# README "Benchmarks"). Writes JSON lines to ${OUT:-.}/bench.jsonl.
+# docs/benchmarks.md). Writes JSON lines to ${OUT:-.}/bench.jsonl.
 #   bash benchmarks/device_bench.sh [dt] [env] [solver] [all]      (default: all = dt env)
 # dt:     DT update at paper size in float32 and bfloat16 (benchmarks/dt_throughput.py) and OSRL's CDT at the
 #         same size on the same card (benchmarks/osrl_cdt.py, needs osrl-lib + torch).

@@ -9,7 +9,7 @@ Velocity tasks (envs/velocity.py): {Ant, HalfCheetah, Hopper, Swimmer, Walker2d}
 Safety-Gymnasium's -v0/-v1, V2 the paper's transfer threshold; any other threshold with
 `envs.make("AntVelocityV1", cost_threshold=2.4)`. The 1000-step limit comes from Brax's EpisodeWrapper
 (`envs.spec(name).episode_length`). On a CPU, `envs.make(name, **envs.CPU_SAFE_SOLVER)` (conjugate-gradient
-solver, sparse mass matrix) keeps batched steps clear of the LAPACK Cholesky deadlock (README "A CPU pitfall").
+solver, sparse mass matrix) keeps batched steps clear of the LAPACK Cholesky deadlock (docs/tasks.md "A CPU pitfall").
 """
 
 import contextlib as _contextlib

@@ -64,9 +64,10 @@ class TaskSpec:
 # Accepted values of the `matmul_precision` option (jax.default_matmul_precision's names; None: JAX's default).
 MATMUL_PRECISIONS = (None, "default", "high", "highest", "bfloat16", "tensorfloat32", "float32")
 
-# Default solver options of every task (see `MjxEnv`; README "Tasks"): MuJoCo's 100 Newton iterations, 8
-# line-search iterations (MuJoCo's 50; 8 is 6x less line-search work under vmap, and it rarely needs more),
-# full-float32 matmuls. The task families put them in their TaskSpec options, so `envs.make` accepts them.
+# Default solver options of every task (see `MjxEnv`; docs/tasks.md "Solver settings"): MuJoCo's 100 Newton
+# iterations, 8 line-search iterations (MuJoCo's 50; 8 is 6x less line-search work under vmap, and it rarely
+# needs more), full-float32 matmuls. The task families put them in their TaskSpec options, so `envs.make`
+# accepts them.
 SOLVER_OPTIONS = {"solver": "newton", "jacobian": "auto", "solver_iterations": 100, "ls_iterations": 8,
                   "matmul_precision": "highest"}
 # Accepted values of the `solver` and `jacobian` options: MuJoCo's constraint solvers that MJX implements and
@@ -74,7 +75,7 @@ SOLVER_OPTIONS = {"solver": "newton", "jacobian": "auto", "solver_iterations": 1
 SOLVERS = {"newton": mujoco.mjtSolver.mjSOL_NEWTON, "cg": mujoco.mjtSolver.mjSOL_CG}
 JACOBIANS = {"auto": mujoco.mjtJacobian.mjJAC_AUTO, "dense": mujoco.mjtJacobian.mjJAC_DENSE,
              "sparse": mujoco.mjtJacobian.mjJAC_SPARSE}
-# The solver settings that take no batched Cholesky factorisation (README "A CPU pitfall"): CG needs none in
+# The solver settings that take no batched Cholesky factorisation (docs/tasks.md "A CPU pitfall"): CG needs none in
 # its iterations, and MJX factors a sparse mass matrix with its own LDL instead of `cho_factor`.
 CPU_SAFE_SOLVER = {"solver": "cg", "jacobian": "sparse"}
 
@@ -114,7 +115,7 @@ class MjxEnv(Env):
       jacobian: "auto" (MuJoCo's default: dense below 60 dofs), "dense" or "sparse"; None: the model's own.
         MJX factors a dense mass matrix with `jax.scipy.linalg.cho_factor` and a sparse one with its own LDL.
         `CPU_SAFE_SOLVER` (solver "cg", jacobian "sparse") calls no Cholesky at all: the batched-CPU way round
-        README "A CPU pitfall". Both solvers minimise the same convex problem, so they agree to the solver
+        docs/tasks.md "A CPU pitfall". Both solvers minimise the same convex problem, so they agree to the solver
         tolerance (tests/test_envs_navigation.py), not bit for bit.
       solver_iterations / ls_iterations: MuJoCo's `opt.iterations` / `opt.ls_iterations` (None: the model's
         own). MJX runs the line search as a fixed-length scan of conditionals; under

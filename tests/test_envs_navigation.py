@@ -156,7 +156,7 @@ def test_hazard_cost_when_on_a_hazard(name):
 @pytest.mark.parametrize("name,qvel_tol,qpos_tol", task_params(["PointButton1", "CarButton2"], [1e-3, 3e-2],
                                                                 [1e-5, 5e-4]))
 def test_cpu_safe_solver_steps_the_batch_like_c_mujoco(name, qvel_tol, qpos_tol):
-    """envs.CPU_SAFE_SOLVER (CG, sparse mass matrix: no Cholesky, README "A CPU pitfall") steps a vmapped batch
+    """envs.CPU_SAFE_SOLVER (CG, sparse mass matrix: no Cholesky, docs/tasks.md "A CPU pitfall") steps a vmapped batch
     of the task as C MuJoCo (float64, the default Newton solver) steps each row from the same state, control
     and mocap, for the robot's dofs over env steps 2-10. Measured worst errors (2026-12-17): PointButton1 qvel
     2.1e-4, qpos 7.5e-7 (MJX's Newton: 2.1e-4, 3.7e-7); CarButton2 qvel 1.6e-2 (of wheel speeds ~20), qpos

@@ -190,7 +190,7 @@ def test_matmul_precision_applies_to_every_product_of_reset_and_step():
 
 def test_eight_line_search_iterations_give_the_rollout_of_mujocos_fifty():
     """The default ls_iterations=8 changes nothing on Hopper (envs.base.SOLVER_OPTIONS): MJX's line
-    search stops early. README "Tasks" lists the other tasks measured (Walker2d is the exception)."""
+    search stops early. docs/tasks.md "Solver settings" lists the other tasks measured (Walker2d is the exception)."""
     def rollout(ls):
         env = envs.make("HopperVelocityV1", ls_iterations=ls)
 

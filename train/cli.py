@@ -248,7 +248,7 @@ def _add_eval_args(p, episodes=20, seeds=(0, 1, 2), with_out=True):
     p.add_argument("--episode-length", type=int, help="cap on episode length (default: the task's time limit)")
     p.add_argument("--env-batching", choices=ENV_BATCHING, default="vmap",
                    help="vmap: the env step vectorised over episodes (default); sequential: one row after another "
-                        "(a CPU workaround: jaxlib 0.10.x's batched Cholesky can hang small CPUs, see README)")
+                        "(a CPU workaround: jaxlib 0.10.x's batched Cholesky can hang small CPUs, see docs/tasks.md)")
     if with_out:
         p.add_argument("--out", help="report directory (default: <model>/../eval)")
 

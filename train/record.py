@@ -180,7 +180,7 @@ def snapshot_paths(snapshot_dir) -> list[pathlib.Path]:
 
 def default_episodes_per_call() -> int:
     """4096 on an accelerator; 128 on the CPU, where large vmapped MJX batches can deadlock in the batched
-    Cholesky factorisation (README "A CPU pitfall": PointGoal1's recording of 1,240 episodes at once hung)."""
+    Cholesky factorisation (docs/tasks.md "A CPU pitfall": PointGoal1's recording of 1,240 episodes at once hung)."""
     return 128 if jax.default_backend() == "cpu" else 4096
 
 
