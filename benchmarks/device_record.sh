@@ -14,7 +14,8 @@
 # `cat records.tar.gz.part-* | tar xz`) with every task's snapshots, metrics, dataset card, manifest and
 # stats (no HDF5: the datasets regenerate from the snapshots with `python benchmarks/record_all.py --tasks T
 # --skip-train`); checkpoints.tar.gz(.part-*) with the checkpoint/ of any run cut off before its last update
-# (what RESUME=1 continues; it unpacks over records.tar.gz's $RUNS); logs.tar.gz, one log per task.
+# (what RESUME=1 continues; it unpacks over records.tar.gz's $RUNS), only if it fits beside the records in
+# CKPT_MAX_MB; logs.tar.gz, one log per task.
 # RUNS=DIR and DATA=DIR (default data/gpu) put the runs and recordings elsewhere, e.g. a second call on the
 # warm machine whose runs warm-start from the first call's (init_from=runs/behaviour/...) under the same names.
 set -u
@@ -84,19 +85,30 @@ for ck in pathlib.Path(os.environ["RUNS"]).glob("*/*/checkpoint"):
     else:
         print(f"keeping {ck} (run not finished: {total} updates planned)")
 PY
-# Snapshots, metrics and cards first and apart from the checkpoints, so that large checkpoints (several cut-off
-# runs) can never crowd the records out of what comes back.
+# Snapshots, metrics and cards first and apart from the checkpoints. The device tool returns at most 8 files of
+# 16 MiB, 64 MiB together, and drops whole files past that (on 2026-12-20 seven 15 MiB checkpoint parts
+# crowded records.tar.gz out). So records.tar.gz always goes in, and the checkpoints only if they fit beside
+# it in CKPT_MAX_MB (default 45); otherwise they stay in $RUNS on the machine, where RESUME=1 on the warm
+# machine still finds them (a later, fresh machine gets them only if they are carried back, under 64 MiB).
+CKPT_MAX_MB=${CKPT_MAX_MB:-45}
 tar czf /tmp/records.tar.gz --exclude='*.hdf5' --exclude=checkpoint "$RUNS" "$DATA" 2>/dev/null
 ckpts=$(find "$RUNS" -mindepth 3 -maxdepth 3 -type d -name checkpoint 2>/dev/null)
+# shellcheck disable=SC2086  # $ckpts is a word list of directories
 [ -n "$ckpts" ] && tar czf /tmp/checkpoints.tar.gz $ckpts
-for f in records checkpoints; do
-  [ -f "/tmp/$f.tar.gz" ] || continue
-  if (( $(stat -c %s "/tmp/$f.tar.gz") > 15 * 1024 * 1024 )); then
-    split -b 15M "/tmp/$f.tar.gz" "$OUT/$f.tar.gz.part-"
+ship() {  # FILE NAME: into $OUT whole or as 15 MiB parts
+  if (( $(stat -c %s "$1") > 15 * 1024 * 1024 )); then split -b 15M "$1" "$OUT/$2.part-"; else cp "$1" "$OUT/$2"; fi
+}
+ship /tmp/records.tar.gz records.tar.gz
+if [ -f /tmp/checkpoints.tar.gz ]; then
+  used=$(( $(stat -c %s /tmp/records.tar.gz) + $(stat -c %s "$OUT/logs.tar.gz") ))
+  size=$(stat -c %s /tmp/checkpoints.tar.gz)
+  if (( used + size <= CKPT_MAX_MB * 1024 * 1024 )); then
+    ship /tmp/checkpoints.tar.gz checkpoints.tar.gz
   else
-    cp "/tmp/$f.tar.gz" "$OUT/$f.tar.gz"
+    echo "checkpoints.tar.gz ($(( size / 1048576 )) MiB) does not fit beside the records in CKPT_MAX_MB=$CKPT_MAX_MB:" \
+      "not returned; the checkpoints stay in $RUNS on this machine (RESUME=1 while it is warm)"
   fi
-done
+fi
 ls -la "$OUT"
 echo "total wall $(( $(date +%s) - start )) s"
 grep -h "exit status\|wall\|Error\|error:" logs/*.log | tail -n 60
