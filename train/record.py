@@ -331,12 +331,13 @@ def main(argv=None) -> int:
                    help="episodes per device call (snapshots are batched up to this; default 4096 on an "
                         "accelerator, 128 on the CPU)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing file")
+    p.add_argument("--no-plot", action="store_true", help="dataset card without the scatter plot (no matplotlib)")
     add_env_option_argument(p)
     a = p.parse_args(argv)
     task = task_spec_or_exit(p, a.task, a.env_options)
     record(task, a.snapshots, a.out, seed=a.seed, episodes_per_snapshot=a.episodes_per_snapshot,
            noise_levels=a.noise_levels, grid=a.grid, max_per_bin=a.max_per_bin, cost_max=a.cost_max,
-           max_episodes_per_call=a.max_episodes_per_call, overwrite=a.overwrite)
+           max_episodes_per_call=a.max_episodes_per_call, overwrite=a.overwrite, plot=not a.no_plot)
     return 0
 
 
