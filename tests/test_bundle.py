@@ -156,3 +156,33 @@ def test_bundled_files_are_valid_dsrl_datasets(path):
     else:
         assert manifest["generator"]["name"] == scripted.SWEEPS[spec.name]["generator"] and manifest["seed"] == 0
         assert len(starts) == scripted.recording_settings(spec.name)["n_traj"]
+
+
+def _kept_runs():
+    """(task, run directory) of every kept behaviour run: data/behaviour/<task>/ and
+    data/behaviour-partial/<task>/<run>/."""
+    runs = [(d.name, d) for d in sorted(BEHAVIOUR.iterdir()) if d.is_dir()]
+    partial = BEHAVIOUR.with_name("behaviour-partial")
+    runs += [(t.name, r) for t in sorted(partial.iterdir()) if t.is_dir() for r in sorted(t.iterdir()) if r.is_dir()]
+    return runs
+
+
+@pytest.mark.parametrize("task,run", _kept_runs(), ids=lambda x: x if isinstance(x, str) else x.name)
+def test_kept_runs_are_snapshots_of_their_task(task, run):
+    # What `copdt record --snapshots RUN` and `--ppo init_from=...` rely on: the run's config names the task of
+    # its directory, and every snapshot loads with an actor sized for that task's observations (one more
+    # input with a Sauté budget) and actions.
+    from train.snapshots import list_snapshots, load_snapshot
+    config = json.loads((run / "config.json").read_text())
+    assert config["task"] == task, run
+    spec = envs.spec(task)
+    snaps = list_snapshots(run)
+    assert snaps, run
+    for path in snaps:
+        arrays, meta = load_snapshot(path)
+        saute = meta["config"].get("saute_budget_max", 0.0) > 0  # older snapshots predate Sauté
+        assert (meta["task"], meta["action_size"]) == (task, spec.action_size), path
+        assert meta["observation_size"] == spec.observation_size + int(saute), path
+        kernel = arrays["actor"]["mean"]["params"]["Dense_0"]["kernel"]
+        assert kernel.shape[0] == meta["observation_size"], path
+        assert arrays["actor"]["log_std"].shape == (spec.action_size,), path
