@@ -19,6 +19,8 @@
 # RUNS=DIR and DATA=DIR (default data/gpu) put the runs and recordings elsewhere, e.g. a second call on the
 # warm machine whose runs warm-start from the first call's (init_from=runs/behaviour/...) under the same names.
 set -u
+# shellcheck source=benchmarks/deadline.sh
+source "$(dirname "$0")/deadline.sh"
 OUT=${OUT:-.}
 TIME_LIMIT=${TIME_LIMIT:-480}
 DEADLINE=${DEADLINE:-570}
@@ -58,18 +60,7 @@ for arg in "$@"; do
   ) > "logs/$t.log" 2>&1 &
   pids+=($!)
 done
-while (( $(date +%s) - start < DEADLINE )); do
-  alive=0
-  for p in "${pids[@]}"; do kill -0 "$p" 2>/dev/null && alive=1; done
-  (( alive )) || break
-  sleep 5
-done
-for p in "${pids[@]}"; do
-  if kill -0 "$p" 2>/dev/null; then
-    echo "stopping job $p at the deadline ($DEADLINE s)"
-    pkill -TERM -P "$p"; kill -TERM "$p" 2>/dev/null
-  fi
-done
+wait_for_jobs "$start" "$DEADLINE" "${pids[@]}"
 sleep 2
 nvidia-smi --query-gpu=name,memory.used --format=csv 2>/dev/null
 tar czf "$OUT/logs.tar.gz" logs

@@ -10,6 +10,8 @@
 # .md; no HDF5, which regenerates from the same command) and one log per task (its last lines hold the
 # quality bar).
 set -u
+# shellcheck source=benchmarks/deadline.sh
+source "$(dirname "$0")/deadline.sh"
 OUT=${OUT:-.}
 DEADLINE=${DEADLINE:-560}
 DEST=/tmp/rerecord
@@ -38,18 +40,7 @@ for item in "$@"; do
     echo "[$task] recording exit status $? after $(( $(date +%s) - start )) s" ) > "$DEST/$task.log" 2>&1 &
   pids+=($!)
 done
-while (( $(date +%s) - start < DEADLINE )); do
-  alive=0
-  for p in "${pids[@]}"; do kill -0 "$p" 2>/dev/null && alive=1; done
-  (( alive )) || break
-  sleep 2
-done
-for p in "${pids[@]}"; do
-  if kill -0 "$p" 2>/dev/null; then
-    echo "stopping job $p at the deadline ($DEADLINE s)"
-    pkill -TERM -P "$p"; kill -TERM "$p" 2>/dev/null
-  fi
-done
+wait_for_jobs "$start" "$DEADLINE" "${pids[@]}"
 tar czf "$OUT/rerecord.tar.gz" --exclude='*.hdf5' -C /tmp rerecord
 ls -la "$OUT"
 echo "total wall $(( $(date +%s) - start )) s"
