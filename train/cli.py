@@ -8,6 +8,7 @@
     copdt stats data/bundled/*.hdf5
     copdt behaviour --task HopperVelocityV1 --out-dir runs/behaviour/hopper     (PPO-Lagrangian)
     copdt record --task HopperVelocityV1 --snapshots runs/behaviour/hopper --out data/
+    copdt regenerate --all --out data/           # the passing datasets, from data/behaviour/*/recording.json
 
 JAX's persistent compilation cache is on by default (~/.cache/copdt-jax/xla, or $COPDT_JAX_CACHE;
 --no-compile-cache turns it off).
@@ -345,6 +346,7 @@ PASSTHROUGH = {
     "behaviour": ("train.ppo_lagrangian", "train a PPO-Lagrangian behaviour agent"),
     "scripted": ("train.scripted", "record demo data with scripted behaviour policies"),
     "bundle": ("train.bundle", "cut a small demo subset from a recording, or record kept snapshots and cut"),
+    "regenerate": ("train.regenerate", "re-record the datasets of kept runs from their recording recipes"),
 }
 
 

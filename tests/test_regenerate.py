@@ -1,0 +1,129 @@
+"""Recording recipes (train.regenerate): regeneration equals the recording it describes, recipe validation,
+the `copdt record` line of a recipe, and the recipes of the kept runs in data/behaviour."""
+
+import dataclasses
+import json
+import pathlib
+
+import numpy as np
+import pytest
+
+import envs
+from _toy_env import toy_spec, write_toy_snapshots
+from copdt_jax import dsrl_io
+from train import regenerate as rg
+from train import scripted
+from train.record import record
+from train.snapshots import list_snapshots
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+SPEC = toy_spec(episode_length=10, name="ToyRecipe")
+SETTINGS = dict(seed=3, episodes_per_snapshot=6, noise_levels=(0.0, 0.4), grid=(4, 4), max_per_bin=5)
+
+
+def _write_recipe(run_dir, **fields):
+    recipe = rg.RecordingRecipe(task=SPEC.name, **fields)
+    (pathlib.Path(run_dir) / rg.RECIPE_FILE).write_text(json.dumps(rg.recipe_dict(recipe)))
+    return recipe
+
+
+@pytest.fixture(scope="module")
+def toy_run(tmp_path_factory):
+    """A toy run with a recipe, and the direct recording the recipe describes."""
+    run = write_toy_snapshots(tmp_path_factory.mktemp("run"), SPEC)
+    direct = record(SPEC, run, tmp_path_factory.mktemp("direct"), card=False, verbose=False, **SETTINGS)
+    _write_recipe(run, file=direct.name, bar={"safe": {"10": 1}, "pass": False}, recorded_on="this test",
+                  **SETTINGS)
+    return run, direct
+
+
+def test_regenerate_equals_the_recording_its_recipe_describes(toy_run, tmp_path):
+    run, direct = toy_run
+    path, report = rg.regenerate(run, tmp_path, task=SPEC, plot=False, verbose=False)
+    assert path.name == direct.name and report["same_file"] and report["recipe_file"] == direct.name
+    a, _ = dsrl_io.read_dataset(direct, obs_dim=2, act_dim=2)
+    b, _ = dsrl_io.read_dataset(path, obs_dim=2, act_dim=2)
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    assert json.loads(direct.with_suffix(".json").read_text())["kept"] == \
+        json.loads(path.with_suffix(".json").read_text())["kept"]
+    assert (report["recipe_safe"], report["recorded_on"]) == ({"10": 1}, "this test")
+    # A second regeneration into the same place refuses and leaves the first file as it was.
+    before = path.read_bytes()
+    with pytest.raises(FileExistsError):
+        rg.regenerate(run, tmp_path, task=SPEC, plot=False, verbose=False)
+    assert path.read_bytes() == before
+
+
+def test_regenerate_reports_a_different_file(toy_run, tmp_path):
+    run, _ = toy_run
+    other = tmp_path / "run"
+    other.mkdir()
+    for p in list_snapshots(run):
+        for f in (p, p.with_suffix(".json")):
+            (other / f.name).write_bytes(f.read_bytes())
+    _write_recipe(other, file="OfflineToyRecipeGymnasium-v0-1-1.hdf5", **SETTINGS)
+    _, report = rg.regenerate(other, tmp_path / "out", task=SPEC, plot=False, verbose=False)
+    assert not report["same_file"]
+    with pytest.raises(ValueError, match="task 'ToyRecipe', but 'Other' was given"):
+        rg.regenerate(other, tmp_path / "out2", task=dataclasses.replace(SPEC, name="Other"), verbose=False)
+
+
+@pytest.mark.parametrize("content,match", [
+    (None, "no recording recipe"),
+    ("[1, 2]", "not a recording recipe"),
+    ('{"format": "other/1", "task": "T", "file": "f"}', "format 'other/1'"),
+    ('{"format": "copdt-recording-recipe/1", "task": "T"}', "key 'file' is missing"),
+    ('{"format": "copdt-recording-recipe/1", "task": "T", "file": "f", "episodes": 3}', "unknown key 'episodes'"),
+    ('{"format": "copdt-recording-recipe/1", "task": "T", "file": "f", "seed": "0"}', "key 'seed' has '0'"),
+    ('{"format": "copdt-recording-recipe/1", "task": "T", "file": "f", "seed": true}', "key 'seed' has True"),
+    ('{"format": "copdt-recording-recipe/1", "task": "T", "file": "f", "grid": [60]}', "key 'grid' has"),
+    ("{not json", "not JSON"),
+])
+def test_load_recipe_names_the_file_and_the_key(tmp_path, content, match):
+    if content is not None:
+        (tmp_path / rg.RECIPE_FILE).write_text(content)
+    with pytest.raises((ValueError, FileNotFoundError), match=match) as e:
+        rg.load_recipe(tmp_path)
+    assert str(tmp_path / rg.RECIPE_FILE) in str(e.value)
+
+
+def test_record_command_of_a_recipe():
+    recipe = rg.RecordingRecipe(task="PointGoal2", file="f.hdf5", episodes_per_snapshot=16, max_per_bin=20,
+                                noise_levels=(0.0, 0.1, 0.2), cost_max=300.0, env_options={"solver": "cg"},
+                                runs=(".", "../other"))
+    assert rg.record_command("data/behaviour/PointGoal2", recipe, "out") == (
+        "copdt record --task PointGoal2 --snapshots data/behaviour/PointGoal2 data/behaviour/PointGoal2/../other "
+        "--out out --seed 0 --episodes-per-snapshot 16 --noise-levels 0,0.1,0.2 --grid 60,50 --max-per-bin 20 "
+        "--cost-max 300 --env-option solver=cg")
+
+
+def test_cli_checks_every_recipe_before_recording(toy_run, tmp_path, capsys):
+    run, _ = toy_run
+    with pytest.raises(SystemExit) as e:
+        rg.main([str(run), str(tmp_path / "no_recipe"), "--out", str(tmp_path / "out")])
+    assert e.value.code == 2 and "no recording recipe" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+    with pytest.raises(SystemExit):
+        rg.main([str(run)])  # neither --out nor --print-command
+
+
+# ------------------------------------------------------------------------ the recipes of data/behaviour
+def test_every_kept_run_has_a_recipe_consistent_with_its_snapshots(capsys):
+    behaviour = ROOT / "data" / "behaviour"
+    runs = rg.kept_runs_with_recipes(behaviour)
+    assert [r.name for r in runs] == sorted(d.name for d in behaviour.iterdir() if d.is_dir())
+    for run in runs:
+        recipe = rg.load_recipe(run)
+        spec = envs.spec(recipe.task)
+        assert recipe.task == run.name and recipe.bar["pass"], run
+        env_id, _, kept = dsrl_io.parse_dsrl_filename(recipe.file)
+        assert env_id == scripted.dsrl_env_id(spec), recipe.file
+        # The file's trajectories are a subset of the episodes rolled out, and hold the recorded safe counts.
+        rolled_out = len(list_snapshots(run)) * len(recipe.noise_levels) * recipe.episodes_per_snapshot
+        assert max(recipe.bar["safe"].values()) <= kept <= rolled_out, (recipe.file, rolled_out)
+    assert rg.main(["--all", "--print-command"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == len(runs)
+    assert ("copdt record --task PointGoal2 --snapshots " + str(ROOT / "data/behaviour/PointGoal2") + " --out D "
+            "--seed 0 --episodes-per-snapshot 16 --noise-levels 0,0.2 --grid 60,50 --max-per-bin 20") in lines

@@ -1,0 +1,183 @@
+"""Regenerate a kept run's dataset from its recording recipe: `copdt regenerate data/behaviour/PointGoal2 --out D`.
+
+We keep behaviour runs, not the datasets: a run directory (`data/behaviour/<task>/`) holds the snapshots and
+`recording.json`, the recipe of the recording that passed the quality bar. The recipe gives the settings of
+`train.record.record` (seed, roll-outs a snapshot and noise level, noise levels, grid, cells, cost cap, task
+options), the run directories pooled, and what that recording wrote and where (file name, quality bar,
+backend). `regenerate` records with those settings and compares: on the recipe's backend the file name (hence
+the kept count and max cost) comes out the same; on another backend the roll-outs part by float rounding, so
+the file can differ a little, and the report says so.
+
+    copdt regenerate --all --out data/                      # every kept run with a recipe
+    copdt regenerate data/behaviour/PointGoal2 --print-command   # the equivalent `copdt record` line
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import pathlib
+import shlex
+import sys
+from typing import Any
+
+RECIPE_FILE = "recording.json"
+FORMAT = "copdt-recording-recipe/1"
+KEPT_RUNS = pathlib.Path(__file__).resolve().parents[1] / "data" / "behaviour"
+
+
+@dataclasses.dataclass(frozen=True)
+class RecordingRecipe:
+    """One recording of a kept run (`train.record.record`'s arguments, and what it wrote)."""
+    task: str
+    file: str                                    # the DSRL file name it wrote: env id, max cost, trajectories
+    seed: int = 0
+    episodes_per_snapshot: int = 10
+    noise_levels: tuple[float, ...] = (0.0, 0.2)
+    grid: tuple[int, int] = (60, 50)
+    max_per_bin: int = 10
+    cost_max: float | None = None
+    env_options: dict = dataclasses.field(default_factory=dict)
+    runs: tuple[str, ...] = (".",)               # run directories pooled, relative to the recipe's directory
+    recorded_on: str = ""                        # backend / card and date, for the report
+    bar: dict = dataclasses.field(default_factory=dict)   # the recorded file's `dataset_stats`: safe counts, pass
+
+    def record_kwargs(self) -> dict:
+        return dict(seed=self.seed, episodes_per_snapshot=self.episodes_per_snapshot,
+                    noise_levels=self.noise_levels, grid=self.grid, max_per_bin=self.max_per_bin,
+                    cost_max=self.cost_max)
+
+
+_TYPES = {"task": str, "file": str, "seed": int, "episodes_per_snapshot": int, "noise_levels": list,
+          "grid": list, "max_per_bin": int, "cost_max": (int, float, type(None)), "env_options": dict,
+          "runs": list, "recorded_on": str, "bar": dict}
+
+
+def load_recipe(run_dir) -> RecordingRecipe:
+    """The recipe in `run_dir/recording.json`; a missing file, another format, an unknown key or a value of
+    the wrong type is a ValueError / FileNotFoundError naming the file and the key."""
+    path = pathlib.Path(run_dir) / RECIPE_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no recording recipe (a kept run has {RECIPE_FILE} beside its snapshots)")
+    try:
+        raw = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not JSON ({e})") from None
+    if not isinstance(raw, dict) or raw.get("format") != FORMAT:
+        got = raw.get("format") if isinstance(raw, dict) else type(raw).__name__
+        raise ValueError(f"{path}: not a recording recipe (format {got!r}, want {FORMAT!r})")
+    fields: dict[str, Any] = {k: v for k, v in raw.items() if k != "format"}
+    for key, value in fields.items():
+        if key not in _TYPES:
+            raise ValueError(f"{path}: unknown key {key!r} (known: {', '.join(sorted(_TYPES))})")
+        if isinstance(value, bool) or not isinstance(value, _TYPES[key]):
+            raise ValueError(f"{path}: key {key!r} has {value!r}, want {_TYPES[key]}")
+    for key in ("task", "file"):
+        if key not in fields:
+            raise ValueError(f"{path}: key {key!r} is missing")
+    if "grid" in fields and (len(fields["grid"]) != 2 or not all(isinstance(g, int) for g in fields["grid"])):
+        raise ValueError(f"{path}: key 'grid' has {fields['grid']!r}, want [cost bins, reward bins]")
+    for key in ("noise_levels", "grid", "runs"):
+        if key in fields:
+            fields[key] = tuple(fields[key])
+    return RecordingRecipe(**fields)
+
+
+def recipe_dict(recipe: RecordingRecipe) -> dict:
+    """The JSON form of a recipe (what `load_recipe` reads back)."""
+    d = {"format": FORMAT, **dataclasses.asdict(recipe)}
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
+
+
+def run_dirs(run_dir, recipe: RecordingRecipe) -> list[pathlib.Path]:
+    """The run directories a recipe pools, resolved against the recipe's directory."""
+    base = pathlib.Path(run_dir)
+    return [(base / r) if r != "." else base for r in recipe.runs]
+
+
+def record_command(run_dir, recipe: RecordingRecipe, out: str = "D") -> str:
+    """The `copdt record` command line of a recipe."""
+    args = ["copdt", "record", "--task", recipe.task, "--snapshots", *map(str, run_dirs(run_dir, recipe)),
+            "--out", out, "--seed", str(recipe.seed), "--episodes-per-snapshot", str(recipe.episodes_per_snapshot),
+            "--noise-levels", ",".join(f"{x:g}" for x in recipe.noise_levels),
+            "--grid", ",".join(map(str, recipe.grid)), "--max-per-bin", str(recipe.max_per_bin)]
+    if recipe.cost_max is not None:
+        args += ["--cost-max", f"{recipe.cost_max:g}"]
+    for k, v in sorted(recipe.env_options.items()):
+        args += ["--env-option", f"{k}={v}"]
+    return shlex.join(args)
+
+
+def regenerate(run_dir, out, *, task=None, overwrite: bool = False, plot: bool = True,
+               max_episodes_per_call: int | None = None, verbose: bool = True) -> tuple[pathlib.Path, dict]:
+    """Records `run_dir`'s recipe into the directory `out`; returns (HDF5 path, report).
+
+    task: a TaskSpec to use instead of the recipe's task name (tests: unregistered toy tasks).
+    The report has `same_file` (the recipe's file name came out again), the recipe's and the new `safe`
+    counts and `pass`, and `recorded_on`.
+    """
+    from train.dataset_card import dataset_stats  # noqa: PLC0415 (jax and the env packages load here)
+    from train.ppo_config import task_spec  # noqa: PLC0415
+    from train.record import record  # noqa: PLC0415
+
+    recipe = load_recipe(run_dir)
+    spec = task_spec(recipe.task if task is None else task, recipe.env_options)
+    if spec.name != recipe.task:
+        raise ValueError(f"{pathlib.Path(run_dir) / RECIPE_FILE}: task {recipe.task!r}, but {spec.name!r} was given")
+    path = record(spec, run_dirs(run_dir, recipe), pathlib.Path(out), overwrite=overwrite, plot=plot,
+                  max_episodes_per_call=max_episodes_per_call, verbose=verbose, **recipe.record_kwargs())
+    stats = dataset_stats(path)
+    report = {"task": recipe.task, "file": path.name, "same_file": path.name == recipe.file,
+              "recipe_file": recipe.file, "recorded_on": recipe.recorded_on,
+              "safe": stats["safe_count"], "recipe_safe": recipe.bar.get("safe"),
+              "pass": stats["pass"], "recipe_pass": recipe.bar.get("pass")}
+    return path, report
+
+
+def kept_runs_with_recipes(root=KEPT_RUNS) -> list[pathlib.Path]:
+    """Every run directory under `root` that has a recipe, sorted."""
+    return sorted(p.parent for p in pathlib.Path(root).glob(f"*/{RECIPE_FILE}"))
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(
+        prog="copdt regenerate",
+        description="Re-record the datasets of kept behaviour runs from their recording recipes "
+                    f"(RUN_DIR/{RECIPE_FILE}) and report whether the recorded file came out again.")
+    p.add_argument("runs", nargs="*", metavar="RUN_DIR", help="kept run directories (data/behaviour/<task>)")
+    p.add_argument("--all", action="store_true", help=f"every run in {KEPT_RUNS} with a recipe")
+    p.add_argument("--out", help="output directory (the DSRL file names come from the data)")
+    p.add_argument("--overwrite", action="store_true", help="replace existing files")
+    p.add_argument("--no-plot", action="store_true", help="dataset cards without the scatter plot (no matplotlib)")
+    p.add_argument("--max-episodes-per-call", type=int, default=None,
+                   help="episodes per device call (default 4096 on an accelerator, 128 on the CPU)")
+    p.add_argument("--print-command", action="store_true",
+                   help="print each recipe's `copdt record` command instead of running it")
+    a = p.parse_args(argv)
+    runs = [pathlib.Path(r) for r in a.runs] + (kept_runs_with_recipes() if a.all else [])
+    if not runs:
+        p.error("give RUN_DIR ... or --all")
+    if not a.print_command and not a.out:
+        p.error("--out is required (or --print-command)")
+    recipes = []
+    for r in runs:  # every recipe is read before anything is recorded
+        try:
+            recipes.append(load_recipe(r))
+        except (FileNotFoundError, ValueError) as e:
+            p.error(str(e))
+    if a.print_command:
+        for r, recipe in zip(runs, recipes):
+            print(record_command(r, recipe, a.out or "D"))
+        return 0
+    reports = []
+    for r in runs:
+        _, report = regenerate(r, a.out, overwrite=a.overwrite, plot=not a.no_plot,
+                               max_episodes_per_call=a.max_episodes_per_call)
+        print(json.dumps(report), flush=True)
+        reports.append(report)
+    return 0 if all(rep["pass"] for rep in reports) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
