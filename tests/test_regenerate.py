@@ -127,3 +127,9 @@ def test_every_kept_run_has_a_recipe_consistent_with_its_snapshots(capsys):
     assert len(lines) == len(runs)
     assert ("copdt record --task PointGoal2 --snapshots " + str(ROOT / "data/behaviour/PointGoal2") + " --out D "
             "--seed 0 --episodes-per-snapshot 16 --noise-levels 0,0.2 --grid 60,50 --max-per-bin 20") in lines
+
+
+def test_copdt_regenerate_is_the_module(capsys):
+    from train import cli
+    assert cli.main(["--no-compile-cache", "regenerate", "--all", "--print-command"]) == 0
+    assert capsys.readouterr().out.count("copdt record --task ") == len(rg.kept_runs_with_recipes()) == 10
