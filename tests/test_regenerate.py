@@ -79,6 +79,8 @@ def test_regenerate_reports_a_different_file(toy_run, tmp_path):
     ('{"format": "copdt-recording-recipe/1", "task": "T", "file": "f", "seed": true}', "key 'seed' has True"),
     ('{"format": "copdt-recording-recipe/1", "task": "T", "file": "f", "grid": [60]}', "key 'grid' has"),
     ("{not json", "not JSON"),
+    ('{"format": "copdt-recording-recipe/1", "task": "T", "file": "f", "noise_levels": [-1]}', "'noise_levels' has"),
+    ('{"format": "copdt-recording-recipe/1", "task": "T", "file": "f", "runs": []}', "key 'runs' has"),
 ])
 def test_load_recipe_names_the_file_and_the_key(tmp_path, content, match):
     if content is not None:

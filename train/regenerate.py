@@ -78,6 +78,11 @@ def load_recipe(run_dir) -> RecordingRecipe:
             raise ValueError(f"{path}: key {key!r} is missing")
     if "grid" in fields and (len(fields["grid"]) != 2 or not all(isinstance(g, int) for g in fields["grid"])):
         raise ValueError(f"{path}: key 'grid' has {fields['grid']!r}, want [cost bins, reward bins]")
+    if "noise_levels" in fields and not all(isinstance(x, (int, float)) and not isinstance(x, bool) and x >= 0
+                                            for x in fields["noise_levels"]):
+        raise ValueError(f"{path}: key 'noise_levels' has {fields['noise_levels']!r}, want action-noise sigmas >= 0")
+    if "runs" in fields and not (fields["runs"] and all(isinstance(r, str) for r in fields["runs"])):
+        raise ValueError(f"{path}: key 'runs' has {fields['runs']!r}, want run directories relative to {path.parent}")
     for key in ("noise_levels", "grid", "runs"):
         if key in fields:
             fields[key] = tuple(fields[key])
@@ -144,7 +149,8 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(
         prog="copdt regenerate",
         description="Re-record the datasets of kept behaviour runs from their recording recipes "
-                    f"(RUN_DIR/{RECIPE_FILE}) and report whether the recorded file came out again.")
+                    f"(RUN_DIR/{RECIPE_FILE}) and report whether the recorded file came out again. Exit status "
+                    "0 when every new file passes the quality bar, 1 when one does not, 2 on bad input.")
     p.add_argument("runs", nargs="*", metavar="RUN_DIR", help="kept run directories (data/behaviour/<task>)")
     p.add_argument("--all", action="store_true", help=f"every run in {KEPT_RUNS} with a recipe")
     p.add_argument("--out", help="output directory (the DSRL file names come from the data)")
@@ -155,7 +161,11 @@ def main(argv=None) -> int:
     p.add_argument("--print-command", action="store_true",
                    help="print each recipe's `copdt record` command instead of running it")
     a = p.parse_args(argv)
-    runs = [pathlib.Path(r) for r in a.runs] + (kept_runs_with_recipes() if a.all else [])
+    runs = [pathlib.Path(r) for r in a.runs]
+    if a.all:
+        runs += kept_runs_with_recipes()
+        if not runs:
+            p.error(f"--all: no {RECIPE_FILE} under {KEPT_RUNS} (a checkout of the repository has them)")
     if not runs:
         p.error("give RUN_DIR ... or --all")
     if not a.print_command and not a.out:
