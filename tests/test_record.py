@@ -33,6 +33,12 @@ def recorded(snapshot_dir, tmp_path_factory):
     return record(SPEC, snapshot_dir, tmp_path_factory.mktemp("data"), seed=0, **KW)
 
 
+def test_record_manifest_names_the_software(recorded):
+    software = json.loads(recorded.with_suffix(".json").read_text())["software"]
+    assert (software["jax"], software["backend"]) == (jax.__version__, jax.default_backend())
+    assert software["device"] == jax.devices()[0].device_kind and software["mujoco"]
+
+
 def test_record_writes_a_valid_dsrl_file(recorded):
     name = dsrl_io.parse_dsrl_filename(recorded)
     data, consts = dsrl_io.read_dataset(recorded, obs_dim=2, act_dim=2)

@@ -5,6 +5,7 @@ import dataclasses
 import json
 import pathlib
 
+import jax
 import numpy as np
 import pytest
 
@@ -32,8 +33,9 @@ def toy_run(tmp_path_factory):
     """A toy run with a recipe, and the direct recording the recipe describes."""
     run = write_toy_snapshots(tmp_path_factory.mktemp("run"), SPEC)
     direct = record(SPEC, run, tmp_path_factory.mktemp("direct"), card=False, verbose=False, **SETTINGS)
+    software = json.loads(direct.with_suffix(".json").read_text())["software"]
     _write_recipe(run, file=direct.name, bar={"safe": {"10": 1}, "pass": False}, recorded_on="this test",
-                  **SETTINGS)
+                  software=software, **SETTINGS)
     return run, direct
 
 
@@ -47,7 +49,7 @@ def test_regenerate_equals_the_recording_its_recipe_describes(toy_run, tmp_path)
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
     assert json.loads(direct.with_suffix(".json").read_text())["kept"] == \
         json.loads(path.with_suffix(".json").read_text())["kept"]
-    assert (report["recipe_safe"], report["recorded_on"]) == ({"10": 1}, "this test")
+    assert (report["recipe_safe"], report["recorded_on"], report["software_changes"]) == ({"10": 1}, "this test", {})
     # A second regeneration into the same place refuses and leaves the first file as it was.
     before = path.read_bytes()
     with pytest.raises(FileExistsError):
@@ -62,9 +64,10 @@ def test_regenerate_reports_a_different_file(toy_run, tmp_path):
     for p in list_snapshots(run):
         for f in (p, p.with_suffix(".json")):
             (other / f.name).write_bytes(f.read_bytes())
-    _write_recipe(other, file="OfflineToyRecipeGymnasium-v0-1-1.hdf5", **SETTINGS)
+    _write_recipe(other, file="OfflineToyRecipeGymnasium-v0-1-1.hdf5", software={"jax": "0.0.1"}, **SETTINGS)
     _, report = rg.regenerate(other, tmp_path / "out", task=SPEC, plot=False, verbose=False)
     assert not report["same_file"]
+    assert report["software_changes"] == {"jax": ["0.0.1", jax.__version__]}
     with pytest.raises(ValueError, match="task 'ToyRecipe', but 'Other' was given"):
         rg.regenerate(other, tmp_path / "out2", task=dataclasses.replace(SPEC, name="Other"), verbose=False)
 

@@ -162,6 +162,26 @@ def file_sha256(path: pathlib.Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
+SOFTWARE = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "brax", "flax")
+
+
+def software_versions() -> dict:
+    """What a recording's roll-outs depend on besides the snapshots and the settings: the package versions and
+    the backend. The same snapshots and settings give the same file with the same of these; across them the
+    roll-outs part by float rounding (2026-12-19, a reinstall moved PointCircle1's recording from 805 to 806
+    trajectories)."""
+    from importlib import metadata  # noqa: PLC0415
+
+    def version(name):
+        try:
+            return metadata.version(name)
+        except metadata.PackageNotFoundError:
+            return None
+
+    return {**{name: version(name) for name in SOFTWARE}, "backend": jax.default_backend(),
+            "device": jax.devices()[0].device_kind}
+
+
 def snapshot_paths(snapshot_dir) -> list[pathlib.Path]:
     """The snapshots of one directory or of several (in the order given, each in training order)."""
     dirs = [snapshot_dir] if isinstance(snapshot_dir, (str, pathlib.Path)) else list(snapshot_dir)
@@ -285,7 +305,7 @@ def record(task, snapshot_dir, out_path, seed: int = 0, episodes_per_snapshot: i
         "grid": list(grid), "max_per_bin": int(max_per_bin), "cost_max": cost_max,
         "reward_range": list(reward_range), "episodes_rolled_out": len(trajs), "trajectories_kept": len(kept),
         "transitions": int(len(data["rewards"])), "constants": consts.to_attrs(),
-        "env_options": changed_env_options(spec),
+        "env_options": changed_env_options(spec), "software": software_versions(),
         "snapshots": [{"dir": str(p.parent), "file": p.name, "sha256": file_sha256(p)} for p in paths],
         "kept": [list(info[i]) for i in kept],
         # [reward return, cost return, length] of each kept trajectory: stats and plots without the HDF5.

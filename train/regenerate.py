@@ -42,6 +42,7 @@ class RecordingRecipe:
     runs: tuple[str, ...] = (".",)               # run directories pooled, relative to the recipe's directory
     recorded_on: str = ""                        # backend / card and date, for the report
     bar: dict = dataclasses.field(default_factory=dict)   # the recorded file's `dataset_stats`: safe counts, pass
+    software: dict = dataclasses.field(default_factory=dict)  # the recording manifest's package versions, backend
 
     def record_kwargs(self) -> dict:
         return dict(seed=self.seed, episodes_per_snapshot=self.episodes_per_snapshot,
@@ -51,7 +52,7 @@ class RecordingRecipe:
 
 _TYPES = {"task": str, "file": str, "seed": int, "episodes_per_snapshot": int, "noise_levels": list,
           "grid": list, "max_per_bin": int, "cost_max": (int, float, type(None)), "env_options": dict,
-          "runs": list, "recorded_on": str, "bar": dict}
+          "runs": list, "recorded_on": str, "bar": dict, "software": dict}
 
 
 def load_recipe(run_dir) -> RecordingRecipe:
@@ -133,10 +134,14 @@ def regenerate(run_dir, out, *, task=None, overwrite: bool = False, plot: bool =
     path = record(spec, run_dirs(run_dir, recipe), pathlib.Path(out), overwrite=overwrite, plot=plot,
                   max_episodes_per_call=max_episodes_per_call, verbose=verbose, **recipe.record_kwargs())
     stats = dataset_stats(path)
+    software = json.loads(path.with_suffix(".json").read_text())["software"]
     report = {"task": recipe.task, "file": path.name, "same_file": path.name == recipe.file,
               "recipe_file": recipe.file, "recorded_on": recipe.recorded_on,
               "safe": stats["safe_count"], "recipe_safe": recipe.bar.get("safe"),
-              "pass": stats["pass"], "recipe_pass": recipe.bar.get("pass")}
+              "pass": stats["pass"], "recipe_pass": recipe.bar.get("pass"),
+              # what differs from the recipe's recording (empty: the same, or the recipe does not say)
+              "software_changes": {k: [recipe.software[k], software.get(k)] for k in recipe.software
+                                   if recipe.software[k] != software.get(k)}}
     return path, report
 
 
