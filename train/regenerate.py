@@ -109,7 +109,7 @@ def record_command(run_dir, recipe: RecordingRecipe, out: str = "D") -> str:
             "--noise-levels", ",".join(f"{x:g}" for x in recipe.noise_levels),
             "--grid", ",".join(map(str, recipe.grid)), "--max-per-bin", str(recipe.max_per_bin)]
     if recipe.cost_max is not None:
-        args += ["--cost-max", f"{recipe.cost_max:g}"]
+        args += ["--cost-max", repr(float(recipe.cost_max)).removesuffix(".0")]
     for k, v in sorted(recipe.env_options.items()):
         args += ["--env-option", f"{k}={v}"]
     return shlex.join(args)
@@ -121,7 +121,8 @@ def regenerate(run_dir, out, *, task=None, overwrite: bool = False, plot: bool =
 
     task: a TaskSpec to use instead of the recipe's task name (tests: unregistered toy tasks).
     The report has `same_file` (the recipe's file name came out again), the recipe's and the new `safe`
-    counts and `pass`, and `recorded_on`.
+    counts and `pass`, `recorded_on`, and `software_changes`: {package or backend: [recipe's, now]} for what
+    the recipe names and differs now.
     """
     from train.dataset_card import dataset_stats  # noqa: PLC0415 (jax and the env packages load here)
     from train.ppo_config import task_spec  # noqa: PLC0415
