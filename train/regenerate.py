@@ -22,6 +22,8 @@ import shlex
 import sys
 from typing import Any
 
+import numpy as np
+
 RECIPE_FILE = "recording.json"
 FORMAT = "copdt-recording-recipe/1"
 KEPT_RUNS = pathlib.Path(__file__).resolve().parents[1] / "data" / "behaviour"
@@ -124,7 +126,7 @@ def regenerate(run_dir, out, *, task=None, overwrite: bool = False, plot: bool =
     counts and `pass`, `recorded_on`, and `software_changes`: {package or backend: [recipe's, now]} for what
     the recipe names and differs now.
     """
-    from train.dataset_card import dataset_stats  # noqa: PLC0415 (jax and the env packages load here)
+    from train.dataset_card import stats_from_returns  # noqa: PLC0415 (jax and the env packages load here)
     from train.ppo_config import task_spec  # noqa: PLC0415
     from train.record import record  # noqa: PLC0415
 
@@ -134,8 +136,12 @@ def regenerate(run_dir, out, *, task=None, overwrite: bool = False, plot: bool =
         raise ValueError(f"{pathlib.Path(run_dir) / RECIPE_FILE}: task {recipe.task!r}, but {spec.name!r} was given")
     path = record(spec, run_dirs(run_dir, recipe), pathlib.Path(out), overwrite=overwrite, plot=plot,
                   max_episodes_per_call=max_episodes_per_call, verbose=verbose, **recipe.record_kwargs())
-    stats = dataset_stats(path)
-    software = json.loads(path.with_suffix(".json").read_text())["software"]
+    # The manifest has what the report needs: the kept trajectories' returns (no second read of the HDF5) and
+    # the software it was recorded with.
+    manifest = json.loads(path.with_suffix(".json").read_text())
+    returns = np.asarray(manifest["kept_returns"], np.float64).reshape(-1, 3)
+    stats = stats_from_returns(returns[:, 0], returns[:, 1])
+    software = manifest["software"]
     report = {"task": recipe.task, "file": path.name, "same_file": path.name == recipe.file,
               "recipe_file": recipe.file, "recorded_on": recipe.recorded_on,
               "safe": stats["safe_count"], "recipe_safe": recipe.bar.get("safe"),
