@@ -172,6 +172,7 @@ def test_kept_runs_are_snapshots_of_their_task(task, run):
     # What `copdt record --snapshots RUN` and `--ppo init_from=...` rely on: the run's config names the task of
     # its directory, and every snapshot loads with an actor sized for that task's observations (one more
     # input with a Sauté budget) and actions.
+    from train.ppo_config import saute_budgets
     from train.snapshots import list_snapshots, load_snapshot
     config = json.loads((run / "config.json").read_text())
     assert config["task"] == task, run
@@ -180,7 +181,7 @@ def test_kept_runs_are_snapshots_of_their_task(task, run):
     assert snaps, run
     for path in snaps:
         arrays, meta = load_snapshot(path)
-        saute = meta["config"].get("saute_budget_max", 0.0) > 0  # older snapshots predate Sauté
+        saute = saute_budgets(meta["config"]) is not None
         assert (meta["task"], meta["action_size"]) == (task, spec.action_size), path
         assert meta["observation_size"] == spec.observation_size + int(saute), path
         kernel = arrays["actor"]["mean"]["params"]["Dense_0"]["kernel"]
