@@ -113,6 +113,38 @@ def test_cli_checks_every_recipe_before_recording(toy_run, tmp_path, capsys):
         rg.main([str(run)])  # neither --out nor --print-command
 
 
+def test_recipe_from_a_recordings_manifest_regenerates_that_recording(toy_run, tmp_path, capsys):
+    run, direct = toy_run
+    moved = tmp_path / "moved"  # the run moved after its recording (data/behaviour-partial -> data/behaviour)
+    moved.mkdir()
+    for f in run.glob("snapshot_*"):
+        (moved / f.name).write_bytes(f.read_bytes())
+    manifest = direct.with_suffix(".json")
+    assert rg.main([str(moved), "--recipe-from", str(manifest), "--recorded-on", "toy, today"]) == 0
+    recipe = rg.load_recipe(moved)
+    m = json.loads(manifest.read_text())
+    assert (recipe.file, recipe.seed, recipe.episodes_per_snapshot, recipe.noise_levels, recipe.grid,
+            recipe.max_per_bin, recipe.runs, recipe.recorded_on) == (
+        direct.name, 3, 6, (0.0, 0.4), (4, 4), 5, (".",), "toy, today")
+    # The bar is the file's: safe counts of its kept cost returns, counted here by hand.
+    crets = np.array([r[1] for r in m["kept_returns"]])
+    assert recipe.bar["safe"] == {str(b): int((crets <= b).sum()) for b in (10, 20, 40, 80)}
+    path, report = rg.regenerate(moved, tmp_path / "out", task=SPEC, plot=False, verbose=False)
+    assert report["same_file"] and report["safe"] == recipe.bar["safe"] and report["software_changes"] == {}
+    # An existing recipe stays unless --overwrite; a changed snapshot is refused, naming it.
+    before = (moved / rg.RECIPE_FILE).read_text()
+    with pytest.raises(SystemExit):
+        rg.main([str(moved), "--recipe-from", str(manifest)])
+    assert "exists" in capsys.readouterr().err and (moved / rg.RECIPE_FILE).read_text() == before
+    snap = sorted(moved.glob("snapshot_*.npz"))[-1]
+    snap.write_bytes(snap.read_bytes() + b"x")
+    with pytest.raises(ValueError, match=snap.name + " differs"):
+        rg.recipe_from_manifest(manifest, moved, recorded_on="")
+    snap.unlink()
+    with pytest.raises(ValueError, match=snap.name + r" \(recorded from .*\) is not in"):
+        rg.recipe_from_manifest(manifest, moved, recorded_on="")
+
+
 # ------------------------------------------------------------------------ the recipes of data/behaviour
 def test_every_kept_run_has_a_recipe_consistent_with_its_snapshots(capsys):
     behaviour = ROOT / "data" / "behaviour"

@@ -10,6 +10,8 @@ the file can differ a little, and the report says so.
 
     copdt regenerate --all --out data/                      # every kept run with a recipe
     copdt regenerate data/behaviour/PointGoal2 --print-command   # the equivalent `copdt record` line
+    copdt regenerate data/behaviour/PointGoal2 --recipe-from D/Offline...-935-320.json --recorded-on "H200, 2026-12-20"
+                                                 # write the recipe of a recording (its manifest) of this run
 """
 
 from __future__ import annotations
@@ -98,6 +100,43 @@ def recipe_dict(recipe: RecordingRecipe) -> dict:
     return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
 
 
+def recipe_from_manifest(manifest_path, run_dir, *, recorded_on: str) -> RecordingRecipe:
+    """The recipe of the recording whose manifest (`<stem>.json` beside the HDF5) is `manifest_path`, for the run
+    directory `run_dir` that now holds its snapshots.
+
+    The manifest names each snapshot with its SHA-256; every one must be in `run_dir` with that digest (the run
+    may have moved since the recording, the snapshots may not have changed), else a ValueError names the
+    snapshot. `bar` comes from the manifest's kept returns (`stats_from_returns`, the quality bar of the file).
+    """
+    from train.dataset_card import stats_from_returns  # noqa: PLC0415
+    from train.record import file_sha256  # noqa: PLC0415
+
+    manifest_path, run_dir = pathlib.Path(manifest_path), pathlib.Path(run_dir)
+    try:
+        m = json.loads(manifest_path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise ValueError(f"{manifest_path}: not a readable recording manifest ({e})") from None
+    need = ("task", "file", "seed", "episodes_per_snapshot", "noise_levels", "grid", "max_per_bin", "cost_max",
+            "env_options", "snapshots", "kept_returns")
+    missing = [k for k in need if not isinstance(m, dict) or k not in m]
+    if missing:
+        raise ValueError(f"{manifest_path}: not a recording manifest (missing {', '.join(missing)})")
+    for snap in m["snapshots"]:
+        local = run_dir / snap["file"]
+        if not local.is_file():
+            raise ValueError(f"{manifest_path}: snapshot {snap['file']} (recorded from {snap['dir']}) is not in {run_dir}")
+        if file_sha256(local) != snap["sha256"]:
+            raise ValueError(f"{manifest_path}: {local} differs from the snapshot recorded (SHA-256)")
+    returns = np.asarray(m["kept_returns"], np.float64).reshape(-1, 3)
+    stats = stats_from_returns(returns[:, 0], returns[:, 1])
+    return RecordingRecipe(
+        task=m["task"], file=m["file"], seed=int(m["seed"]), episodes_per_snapshot=int(m["episodes_per_snapshot"]),
+        noise_levels=tuple(float(x) for x in m["noise_levels"]), grid=tuple(int(g) for g in m["grid"]),
+        max_per_bin=int(m["max_per_bin"]), cost_max=m["cost_max"], env_options=dict(m["env_options"]),
+        runs=(".",), recorded_on=recorded_on, bar={"safe": stats["safe_count"], "pass": stats["pass"]},
+        software=dict(m.get("software", {})))
+
+
 def run_dirs(run_dir, recipe: RecordingRecipe) -> list[pathlib.Path]:
     """The run directories a recipe pools, resolved against the recipe's directory."""
     base = pathlib.Path(run_dir)
@@ -170,10 +209,28 @@ def main(argv=None) -> int:
     p.add_argument("--no-plot", action="store_true", help="dataset cards without the scatter plot (no matplotlib)")
     p.add_argument("--max-episodes-per-call", type=int, default=None,
                    help="episodes per device call (default 4096 on an accelerator, 128 on the CPU)")
+    p.add_argument("--recipe-from", metavar="MANIFEST",
+                   help="write RUN_DIR's recipe from a recording's manifest (the .json beside its HDF5) of "
+                        "RUN_DIR's snapshots, instead of recording")
+    p.add_argument("--recorded-on", default="", help="with --recipe-from: the card or backend and the date")
     p.add_argument("--print-command", action="store_true",
                    help="print each recipe's `copdt record` command instead of running it")
     a = p.parse_args(argv)
     runs = [pathlib.Path(r) for r in a.runs]
+    if a.recipe_from:
+        if len(runs) != 1 or a.all:
+            p.error("--recipe-from: give exactly one RUN_DIR (the run whose snapshots the recording used)")
+        target = runs[0] / RECIPE_FILE
+        if target.exists() and not a.overwrite:
+            p.error(f"{target} exists (--overwrite replaces it)")
+        try:
+            recipe = recipe_from_manifest(a.recipe_from, runs[0], recorded_on=a.recorded_on)
+        except ValueError as e:
+            p.error(str(e))
+        from eval.report import atomic_write  # noqa: PLC0415
+        atomic_write(str(target), json.dumps(recipe_dict(recipe), indent=1) + "\n")
+        print(json.dumps({"recipe": str(target), "file": recipe.file, **recipe.bar}))
+        return 0
     if a.all:
         runs += kept_runs_with_recipes()
         if not runs:
