@@ -103,3 +103,6 @@ fi
 ls -la "$OUT"
 echo "total wall $(( $(date +%s) - start )) s"
 grep -h "exit status\|wall\|Error\|error:" logs/*.log | tail -n 60
+# The quality bar of every recording, from the manifests: in the call's printed output too, which comes back
+# even when the files do not (a machine taken back during the fetch).
+python benchmarks/summarize_records.py "$DATA" --runs "$RUNS" 2>&1 | tail -n 40

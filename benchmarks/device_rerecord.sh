@@ -45,3 +45,6 @@ tar czf "$OUT/rerecord.tar.gz" --exclude='*.hdf5' -C /tmp rerecord
 ls -la "$OUT"
 echo "total wall $(( $(date +%s) - start )) s"
 for log in "$DEST"/*.log; do echo "== $log"; grep -h "episodes in\|kept,\|exit status\|Error" "$log" | tail -n 5; done
+# The quality bar of every recording, from the manifests: in the call's printed output too, which comes back
+# even when rerecord.tar.gz does not.
+python benchmarks/summarize_records.py "$DEST" 2>&1 | tail -n 40
