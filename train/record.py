@@ -316,8 +316,9 @@ def record(task, snapshot_dir, out_path, seed: int = 0, episodes_per_snapshot: i
         print(f"[record {spec.name}] {len(trajs)} episodes -> {len(kept)} kept, {len(data['rewards'])} steps: "
               f"{out_path}", flush=True)
     if card:
-        dataset_card(out_path, plot=plot)
-        print(json.dumps(dataset_stats(out_path), indent=1))
+        c = dataset_card(out_path, plot=plot)  # one read of the file: the card holds `dataset_stats`'s checks
+        print(json.dumps({"file": str(out_path), "task": c["task"], "transitions": c["transitions"], **c["quality"]},
+                         indent=1))
     return out_path
 
 
