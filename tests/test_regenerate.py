@@ -143,6 +143,10 @@ def test_recipe_from_a_recordings_manifest_regenerates_that_recording(toy_run, t
     snap.unlink()
     with pytest.raises(ValueError, match=snap.name + r" \(recorded from .*\) is not in"):
         rg.recipe_from_manifest(manifest, moved, recorded_on="")
+    pooled = tmp_path / "pooled.json"
+    pooled.write_text(json.dumps({**m, "snapshots": m["snapshots"] + [{**m["snapshots"][0], "dir": "/elsewhere"}]}))
+    with pytest.raises(ValueError, match="pools 2 run directories"):
+        rg.recipe_from_manifest(pooled, moved, recorded_on="")
 
 
 # ------------------------------------------------------------------------ the recipes of data/behaviour

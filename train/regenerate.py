@@ -106,7 +106,7 @@ def recipe_from_manifest(manifest_path, run_dir, *, recorded_on: str) -> Recordi
 
     The manifest names each snapshot with its SHA-256; every one must be in `run_dir` with that digest (the run
     may have moved since the recording, the snapshots may not have changed), else a ValueError names the
-    snapshot. `bar` comes from the manifest's kept returns (`stats_from_returns`, the quality bar of the file).
+    snapshot. A recording that pooled several runs is refused (its recipe lists them in `runs`). `bar` comes from the manifest's kept returns (`stats_from_returns`, the quality bar of the file).
     """
     from train.dataset_card import stats_from_returns  # noqa: PLC0415
     from train.record import file_sha256  # noqa: PLC0415
@@ -121,6 +121,10 @@ def recipe_from_manifest(manifest_path, run_dir, *, recorded_on: str) -> Recordi
     missing = [k for k in need if not isinstance(m, dict) or k not in m]
     if missing:
         raise ValueError(f"{manifest_path}: not a recording manifest (missing {', '.join(missing)})")
+    pooled = sorted({snap.get("dir") for snap in m["snapshots"]})
+    if len(pooled) > 1:  # same file names in several runs: a recipe with several `runs`, written by hand
+        raise ValueError(f"{manifest_path}: the recording pools {len(pooled)} run directories ({', '.join(pooled)}); "
+                         f"--recipe-from takes a recording of one run (write a recipe with several 'runs' by hand)")
     for snap in m["snapshots"]:
         local = run_dir / snap["file"]
         if not local.is_file():
