@@ -87,6 +87,13 @@ def stats_from_returns(rets, crets, *, budgets: Sequence[float] = BUDGETS, min_s
             "pass": all(c["pass"] for c in criteria.values())}
 
 
+def stats_from_manifest(manifest: dict, **kwargs) -> dict:
+    """The quality-bar checks of a recording from its manifest's `kept_returns` (no read of the HDF5); kwargs as
+    `stats_from_returns`."""
+    returns = np.asarray(manifest["kept_returns"], np.float64).reshape(-1, 3)  # [reward, cost, length] rows
+    return stats_from_returns(returns[:, 0], returns[:, 1], **kwargs)
+
+
 def dataset_stats(path, **kwargs) -> dict:
     """Quality-bar checks of a DSRL file (module doc); kwargs as `stats_from_returns`."""
     data, consts, rets, crets, _ = _returns(path)

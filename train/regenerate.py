@@ -24,8 +24,6 @@ import shlex
 import sys
 from typing import Any
 
-import numpy as np
-
 RECIPE_FILE = "recording.json"
 FORMAT = "copdt-recording-recipe/1"
 KEPT_RUNS = pathlib.Path(__file__).resolve().parents[1] / "data" / "behaviour"
@@ -106,9 +104,10 @@ def recipe_from_manifest(manifest_path, run_dir, *, recorded_on: str) -> Recordi
 
     The manifest names each snapshot with its SHA-256; every one must be in `run_dir` with that digest (the run
     may have moved since the recording, the snapshots may not have changed), else a ValueError names the
-    snapshot. A recording that pooled several runs is refused (its recipe lists them in `runs`). `bar` comes from the manifest's kept returns (`stats_from_returns`, the quality bar of the file).
+    snapshot. A recording that pooled several runs is refused (its recipe lists them in `runs`). `bar` comes
+    from the manifest's kept returns (`stats_from_manifest`, the quality bar of the file).
     """
-    from train.dataset_card import stats_from_returns  # noqa: PLC0415
+    from train.dataset_card import stats_from_manifest  # noqa: PLC0415
     from train.record import file_sha256  # noqa: PLC0415
 
     manifest_path, run_dir = pathlib.Path(manifest_path), pathlib.Path(run_dir)
@@ -131,8 +130,7 @@ def recipe_from_manifest(manifest_path, run_dir, *, recorded_on: str) -> Recordi
             raise ValueError(f"{manifest_path}: snapshot {snap['file']} (recorded from {snap['dir']}) is not in {run_dir}")
         if file_sha256(local) != snap["sha256"]:
             raise ValueError(f"{manifest_path}: {local} differs from the snapshot recorded (SHA-256)")
-    returns = np.asarray(m["kept_returns"], np.float64).reshape(-1, 3)
-    stats = stats_from_returns(returns[:, 0], returns[:, 1])
+    stats = stats_from_manifest(m)
     return RecordingRecipe(
         task=m["task"], file=m["file"], seed=int(m["seed"]), episodes_per_snapshot=int(m["episodes_per_snapshot"]),
         noise_levels=tuple(float(x) for x in m["noise_levels"]), grid=tuple(int(g) for g in m["grid"]),
@@ -169,7 +167,7 @@ def regenerate(run_dir, out, *, task=None, overwrite: bool = False, plot: bool =
     counts and `pass`, `recorded_on`, and `software_changes`: {package or backend: [recipe's, now]} for what
     the recipe names and differs now.
     """
-    from train.dataset_card import stats_from_returns  # noqa: PLC0415 (jax and the env packages load here)
+    from train.dataset_card import stats_from_manifest  # noqa: PLC0415 (jax and the env packages load here)
     from train.ppo_config import task_spec  # noqa: PLC0415
     from train.record import record  # noqa: PLC0415
 
@@ -182,8 +180,7 @@ def regenerate(run_dir, out, *, task=None, overwrite: bool = False, plot: bool =
     # The manifest has what the report needs: the kept trajectories' returns (no second read of the HDF5) and
     # the software it was recorded with.
     manifest = json.loads(path.with_suffix(".json").read_text())
-    returns = np.asarray(manifest["kept_returns"], np.float64).reshape(-1, 3)
-    stats = stats_from_returns(returns[:, 0], returns[:, 1])
+    stats = stats_from_manifest(manifest)
     software = manifest["software"]
     report = {"task": recipe.task, "file": path.name, "same_file": path.name == recipe.file,
               "recipe_file": recipe.file, "recorded_on": recipe.recorded_on,
