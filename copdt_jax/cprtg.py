@@ -11,7 +11,8 @@ import jax.numpy as jnp
 from copdt_jax.config import DeployConfig
 
 
-def beta_schedule(ctg: jax.Array, initial_ctg: jax.Array, cfg: DeployConfig) -> jax.Array:
+def beta_schedule(ctg: jax.Array, initial_ctg: jax.Array, cfg: DeployConfig,
+                  beta_end: jax.Array | None = None) -> jax.Array:
     """beta_t from the current cost-to-go C_t and the budget C_1 (Eq. 10).
 
     "linear" (our reading, `copdt.md`): beta falls linearly from beta_start at C_t = C_1 to beta_end at
@@ -21,17 +22,20 @@ def beta_schedule(ctg: jax.Array, initial_ctg: jax.Array, cfg: DeployConfig) -> 
     equals beta_end for every C_t in [0, C_1].
     "constant": beta_end throughout (the W/o CD ablation).
     A budget C_1 <= 0 gives beta_end (nothing left to spend).
+    beta_end: a traced value in place of cfg.beta_end, so that one compiled policy serves every beta_end of a
+    sweep (paper Fig. 7); None: cfg.beta_end.
     """
     ctg = jnp.asarray(ctg, jnp.float32)
     c1 = jnp.asarray(initial_ctg, jnp.float32)
     safe_c1 = jnp.where(c1 > 0, c1, 1.0)
-    lo, hi = cfg.beta_end, cfg.beta_start
+    lo = jnp.asarray(cfg.beta_end if beta_end is None else beta_end, jnp.float32)
+    hi = jnp.float32(cfg.beta_start)
     if cfg.beta_form == "linear":
-        beta = jnp.clip(lo + (hi - lo) * ctg / safe_c1, min(lo, hi), max(lo, hi))
+        beta = jnp.clip(lo + (hi - lo) * ctg / safe_c1, jnp.minimum(lo, hi), jnp.maximum(lo, hi))
     elif cfg.beta_form == "printed":
         beta = jnp.minimum(hi + (hi - lo) * (ctg - c1) / safe_c1, lo)
     elif cfg.beta_form == "constant":
-        beta = jnp.full_like(ctg, lo)
+        beta = jnp.broadcast_to(lo, jnp.broadcast_shapes(ctg.shape, lo.shape))
     else:
         raise ValueError(f"DeployConfig.beta_form must be 'linear', 'printed' or 'constant', got {cfg.beta_form!r}")
     return jnp.where(c1 > 0, beta, lo)

@@ -35,7 +35,9 @@ from copdt_jax.types import Params, Prompts
 class EpisodeInput:
     """What one episode needs: budget C_1, environment index i, the task's RTG scale, the prompt tau*
     (leaves [L, ...]), for cprtg.mode "fixed" (CDT-style hand-set RTG) the initial target return, and
-    optionally the task's RTG-token support per timestep (`rtg_low` / `rtg_high` [T + 1], None: no clip)."""
+    optionally the task's RTG-token support per timestep (`rtg_low` / `rtg_high` [T + 1], None: no clip) and
+    a traced beta_end in place of `DeployConfig.beta_end` (Eq. 10; None: the config's), so that one compiled
+    deployment step serves a whole beta sweep."""
 
     budget: jax.Array
     env: jax.Array
@@ -44,6 +46,7 @@ class EpisodeInput:
     target_return: jax.Array
     rtg_low: jax.Array | None = None
     rtg_high: jax.Array | None = None
+    beta_end: jax.Array | None = None
 
 
 @struct.dataclass
@@ -65,6 +68,7 @@ class PolicyState:
     t: jax.Array
     rtg_low: jax.Array | None = None  # RTG-token support per timestep [T + 1] (None: no clip)
     rtg_high: jax.Array | None = None
+    beta_end: jax.Array | None = None  # None: DeployConfig.beta_end
 
 
 def _push(buf: jax.Array, value: jax.Array) -> jax.Array:
@@ -90,7 +94,8 @@ def make_policy(networks: CoPDTNetworks, cfg: CoPDTConfig, obs_mask: jax.Array, 
             reward_scale=f32(ep.reward_scale), budget=f32(ep.budget), cost_to_go=f32(ep.budget),
             fixed_rtg=f32(ep.target_return), t=jnp.zeros((), jnp.int32),
             rtg_low=None if ep.rtg_low is None else f32(ep.rtg_low),
-            rtg_high=None if ep.rtg_high is None else f32(ep.rtg_high))
+            rtg_high=None if ep.rtg_high is None else f32(ep.rtg_high),
+            beta_end=None if ep.beta_end is None else f32(ep.beta_end))
 
     def act(params: Params, state: PolicyState, obs: jax.Array, last_cost: jax.Array, key: jax.Array,
             last_reward: jax.Array = 0.0):
@@ -117,7 +122,7 @@ def make_policy(networks: CoPDTNetworks, cfg: CoPDTConfig, obs_mask: jax.Array, 
             if q.mode == "deterministic":
                 rtg_now = mean[-1]
             else:
-                beta = beta_schedule(ctg_now, s.budget, d)
+                beta = beta_schedule(ctg_now, s.budget, d, s.beta_end)
                 rtg_now = gaussian_quantile_rtg(key_rtg, mean[-1], log_std[-1], beta, d.num_rtg_samples)
             if d.clip_rtg_to_support and s.rtg_high is not None:
                 t_sup = jnp.minimum(state.t, s.rtg_high.shape[-1] - 1)

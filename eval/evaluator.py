@@ -86,13 +86,19 @@ def _deploy_config(model, opts: EvalOptions):
     return model.config.replace(deploy=dataclasses.replace(d, **changes))
 
 
+def _without_beta_end(cfg, model):
+    """`cfg` with the model's own beta_end: the rollout takes beta_end as an input (one compile a sweep)."""
+    return cfg.replace(deploy=dataclasses.replace(cfg.deploy, beta_end=model.config.deploy.beta_end))
+
+
 @functools.lru_cache(maxsize=32)
 def _task_rollout(networks, cfg, task: str, length: int, act_size: int, obs_mask_key, act_mask_key, mesh=None,
                   env_batching: str = "vmap"):
     """The jitted batched rollout of one task (cached: repeated evaluations do not recompile).
 
     Task constants (prompt, env index, RTG scale) travel in the broadcast `params` argument
-    {"model", "prompt", "env", "scale"} so that the traced graph holds no per-task arrays.
+    {"model", "prompt", "env", "scale"} so that the traced graph holds no per-task arrays, and beta_end in
+    the per-episode inputs, so that `cfg` (the cache key) holds none of it: a beta sweep compiles once.
     """
     obs_mask, act_mask = np.asarray(obs_mask_key[1]).reshape(obs_mask_key[0]), np.asarray(act_mask_key[1]).reshape(act_mask_key[0])
     init, act = make_policy(networks, cfg, obs_mask, act_mask)
@@ -100,7 +106,8 @@ def _task_rollout(networks, cfg, task: str, length: int, act_size: int, obs_mask
     def task_init(p, ep, key):
         return init(p["model"], EpisodeInput(budget=ep["budget"], env=p["env"], reward_scale=p["scale"],
                                              prompt=p["prompt"], target_return=ep["target_return"],
-                                             rtg_low=p["rtg_low"], rtg_high=p["rtg_high"]), key)
+                                             rtg_low=p["rtg_low"], rtg_high=p["rtg_high"],
+                                             beta_end=ep["beta_end"]), key)
 
     def task_act(p, state, obs, last_cost, key, last_reward=0.0):
         action, state = act(p["model"], state, obs, last_cost, key, last_reward=last_reward)
@@ -138,7 +145,7 @@ def evaluate(model, opts: EvalOptions = EvalOptions(), report_fn: Callable[[str]
             raise ValueError(f"task {name}: the environment has obs/act sizes {spec.observation_size}/{spec.action_size}, "
                              f"the model was trained on {const.obs_dim}/{const.act_dim}")
         length = opts.episode_length or spec.episode_length
-        rollout = _task_rollout(model.networks, cfg, const.task, length, spec.action_size,
+        rollout = _task_rollout(model.networks, _without_beta_end(cfg, model), const.task, length, spec.action_size,
                                 _hashable(model.deploy["obs_mask"]), _hashable(model.deploy["act_mask"]), mesh,
                                 opts.env_batching)
         task_params = {"model": model.params, "prompt": jax.tree.map(lambda x: x[m], model.deploy["prompts"]),
@@ -152,7 +159,8 @@ def evaluate(model, opts: EvalOptions = EvalOptions(), report_fn: Callable[[str]
         targets = target_returns(model, m, budgets)[grid_b]
         keys = jax.vmap(lambda s, b, e: jax.random.fold_in(jax.random.fold_in(jax.random.fold_in(
             jax.random.PRNGKey(s), m), b), e))(jnp.asarray(grid_s), jnp.asarray(grid_b), jnp.asarray(grid_e))
-        inputs = {"budget": jnp.asarray(budget_vals), "target_return": jnp.asarray(targets)}
+        inputs = {"budget": jnp.asarray(budget_vals), "target_return": jnp.asarray(targets),
+                  "beta_end": jnp.full(budget_vals.shape, cfg.deploy.beta_end, jnp.float32)}
         t0 = time.perf_counter()
         stats = run_in_chunks(rollout, task_params, inputs, keys, opts.max_parallel, mesh=mesh)
         dt = time.perf_counter() - t0
@@ -167,7 +175,8 @@ def evaluate(model, opts: EvalOptions = EvalOptions(), report_fn: Callable[[str]
 
 def beta_sweep(model, beta_ends: Sequence[float], opts: EvalOptions = EvalOptions(),
                report_fn: Callable[[str], None] = print, mesh=None) -> list[dict]:
-    """Normalised reward/cost per task for each beta_end (paper Fig. 7), without retraining."""
+    """Normalised reward/cost per task for each beta_end (paper Fig. 7), without retraining. beta_end is an
+    input of the rollout, so the sweep compiles once; every beta_end sees the same episode keys."""
     points = []
     for b in beta_ends:
         rows = evaluate(model, dataclasses.replace(opts, beta_end=float(b)), report_fn, mesh=mesh)

@@ -54,3 +54,18 @@ def test_sample_quantile_approaches_the_gaussian_quantile():
         errors.append(float(jnp.sqrt(jnp.mean((draws - analytic) ** 2))))
     assert errors[0] > errors[1] > errors[2]
     assert errors[2] < 0.012  # ~ sqrt(q(1-q)/X) / pdf * sigma = 0.0086 at X = 10,000
+
+
+@pytest.mark.parametrize("form", ["linear", "printed", "constant"])
+def test_traced_beta_end_equals_the_configured_one(form):
+    # One compiled schedule with beta_end as an argument gives, for each beta_end, what a config holding that
+    # beta_end gives (the beta sweep compiles once); hand values: linear at C = 20 of 40, 0.5 + 0.49 / 2.
+    ctg = jnp.array([60.0, 40.0, 20.0, 0.0, -10.0])
+    traced = jax.jit(lambda b: beta_schedule(ctg, 40.0, DeployConfig(beta_start=0.99, beta_form=form), b))
+    for b in (0.5, 0.8, 0.95):
+        expected = beta_schedule(ctg, 40.0, DeployConfig(beta_start=0.99, beta_end=b, beta_form=form))
+        np.testing.assert_allclose(traced(jnp.float32(b)), expected, rtol=0, atol=1e-7)
+    assert traced._cache_size() == 1
+    if form == "linear":
+        assert float(traced(jnp.float32(0.5))[2]) == pytest.approx(0.745, abs=1e-6)
+    assert float(beta_schedule(5.0, 0.0, CFG, jnp.float32(0.6))) == pytest.approx(0.6)  # C_1 <= 0: beta_end

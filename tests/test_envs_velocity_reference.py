@@ -146,9 +146,9 @@ def run_ours_float64(workdir, task, qpos0, qvel0, actions):
         return {k: f[k] for k in f.files}
 
 
-# float64 in a fresh process compiles each model again (40-80 s on 2 cores): Ant (contacts) and Hopper by
-# default, the other three with --slow.
-F64_DEFAULT = ("Ant", "Hopper")
+# float64 in a fresh process compiles each model again (40-80 s on 2 cores, Ant 120-260 s in CI): Hopper
+# (a foot-ground contact) by default, the other four with --slow; Ant's float32 steps stay in the default run.
+F64_DEFAULT = ("Hopper",)
 
 
 @pytest.mark.parametrize("robot", [r if r in F64_DEFAULT else pytest.param(r, marks=pytest.mark.slow) for r in ROBOTS])

@@ -2,6 +2,8 @@
 at the first done (the reference loop breaks there), fresh initial states per episode, chunking, errors."""
 
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -33,11 +35,12 @@ def model(tmp_path_factory):
     return pipeline.load_model(pipeline.save_model(d / "model", cfg, nets, params, bank, info))
 
 
-def sequential_returns(model, budgets, seeds, episodes):
-    """Plain Python loop over episodes and steps, reproducing the evaluator's key layout."""
+def sequential_returns(model, budgets, seeds, episodes, cfg=None):
+    """Plain Python loop over episodes and steps, reproducing the evaluator's key layout (cfg: in place of
+    the model's config)."""
     env = envs.make(TASK)
     reset, step = jax.jit(env.reset), jax.jit(env.step)
-    init, act = make_policy(model.networks, model.config, model.deploy["obs_mask"], model.deploy["act_mask"])
+    init, act = make_policy(model.networks, cfg or model.config, model.deploy["obs_mask"], model.deploy["act_mask"])
     init, act = jax.jit(init), jax.jit(act)
     prompt = jax.tree.map(lambda x: x[0], model.deploy["prompts"])
     out = []
@@ -82,6 +85,49 @@ def test_batched_evaluator_equals_sequential_rollout(model, env_batching):
     # Fresh random initial state per episode: no two episodes have identical returns.
     assert len(np.unique(np.round(batched[:, 0], 6))) == len(batched)
     assert {r["budget"] for r in rows} == set(budgets)
+
+
+def test_beta_sweep_compiles_once_and_each_beta_is_the_configured_one(model):
+    # beta_end reaches the rollout as an input: after one evaluation (the options of the test above, so the
+    # rollout is already compiled), other beta_ends compile nothing.
+    opts = evaluator.EvalOptions(budgets=(5.0, 20.0), seeds=(0,), episodes=2, episode_length=LENGTH, max_parallel=3)
+    evaluator.evaluate(model, opts, report_fn=lambda s: None)
+    compiles = []
+    listener = lambda event, duration, **kw: compiles.append(event) if "backend_compile" in event else None
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        rows = {b: evaluator.evaluate(model, dataclasses.replace(opts, beta_end=b), report_fn=lambda s: None)
+                for b in (0.05, 0.95)}
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+    assert compiles == []
+    assert all(r["beta_end"] == b for b, rs in rows.items() for r in rs)
+    # The deployment step with beta_end as an episode input equals the one with beta_end in its config (a
+    # constant of the graph): the same RTG tokens (the beta_t-quantiles, Eq. 10) and actions, step by step.
+    # (The returns above cannot show it: the scaled-up action head saturates the actions.)
+    obs = jax.random.normal(jax.random.PRNGKey(1), (6, envs.spec(TASK).observation_size))
+    ep = lambda b: EpisodeInput(budget=jnp.float32(20.0), env=model.deploy["task_env"][0],
+                                reward_scale=model.deploy["reward_scale"][0],
+                                prompt=jax.tree.map(lambda x: x[0], model.deploy["prompts"]),
+                                target_return=jnp.float32(0.0), beta_end=b)
+
+    def tokens(cfg):
+        init, act = make_policy(model.networks, cfg, model.deploy["obs_mask"], model.deploy["act_mask"])
+
+        def run(b):
+            def step(state, o):
+                a, state = act(model.params, state, o, jnp.float32(1.0), jax.random.PRNGKey(2))
+                return state, (a, state.rtg[-1])
+            return jax.lax.scan(step, init(model.params, ep(b), jax.random.PRNGKey(0)), obs)[1]
+        return jax.jit(run)
+
+    static = {b: tokens(model.config.replace(deploy=dataclasses.replace(model.config.deploy, beta_end=b)))(None)
+              for b in (0.05, 0.95)}
+    traced = tokens(model.config)
+    for b in (0.05, 0.95):
+        jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-6), traced(jnp.float32(b)),
+                     static[b])
+    assert not np.allclose(static[0.05][1], static[0.95][1]), "beta_end did not change the RTG tokens"
 
 
 def test_bad_budgets_and_unknown_task(model):
