@@ -145,9 +145,9 @@ def evaluate(model, opts: EvalOptions = EvalOptions(), report_fn: Callable[[str]
             raise ValueError(f"task {name}: the environment has obs/act sizes {spec.observation_size}/{spec.action_size}, "
                              f"the model was trained on {const.obs_dim}/{const.act_dim}")
         length = opts.episode_length or spec.episode_length
-        rollout = _task_rollout(model.networks, _without_beta_end(cfg, model), const.task, length, spec.action_size,
-                                _hashable(model.deploy["obs_mask"]), _hashable(model.deploy["act_mask"]), mesh,
-                                opts.env_batching)
+        rollout = _task_rollout(model.networks, _without_beta_end(cfg, model), const.task, length,
+                                spec.action_size, _hashable(model.deploy["obs_mask"]),
+                                _hashable(model.deploy["act_mask"]), mesh, opts.env_batching)
         task_params = {"model": model.params, "prompt": jax.tree.map(lambda x: x[m], model.deploy["prompts"]),
                        "env": model.deploy["task_env"][m], "scale": model.deploy["reward_scale"][m],
                        # RTG-token support (models saved before it existed have none: no clip)

@@ -22,7 +22,26 @@ def pytest_addoption(parser):
 
 # pytest-xdist (`-n 2 --dist loadgroup` in pyproject): each test module is one group, so that its module-scoped
 # fixtures are built once; modules that share compiled functions (tests/_nav_shared.py) share a group.
-XDIST_GROUPS = {"test_envs_navigation": "navigation", "test_envs_navigation_reference": "navigation"}
+# The pipeline and finetune tests share one pretrained tiny model (the session fixtures below).
+XDIST_GROUPS = {"test_envs_navigation": "navigation", "test_envs_navigation_reference": "navigation",
+                "test_pipeline_policy": "tiny_pretrained", "test_finetune": "tiny_pretrained"}
+
+
+@pytest.fixture(scope="session")
+def tiny_data_files(tmp_path_factory):
+    """tests/tiny_pretrained.py's three synthetic tasks as DSRL files (read-only for the tests)."""
+    from tiny_pretrained import write_data
+    return write_data(tmp_path_factory.mktemp("tiny_data"))
+
+
+@pytest.fixture(scope="session")
+def tiny_trained(tiny_data_files, tmp_path_factory):
+    """(run dir, loaded model) of `tiny_cfg()` trained on `tiny_data_files`: every stage, once a worker."""
+    from tiny_pretrained import tiny_cfg
+    from train import pipeline
+    out = tmp_path_factory.mktemp("tiny_run")
+    model_dir = pipeline.train_copdt(tiny_cfg(), tiny_data_files, out, progress=False, report=lambda s: None)
+    return out, pipeline.load_model(model_dir)
 
 
 def pytest_collection_modifyitems(config, items):

@@ -1,6 +1,7 @@
 """Few-shot transfer (train.finetune): FFT / LoRA / scratch on a new task of a pretrained model's environment."""
 
 import json
+import pathlib
 import re
 
 import jax
@@ -12,22 +13,20 @@ from flax import traverse_util
 from copdt_jax import dsrl_io, lora
 from copdt_jax.policy import make_policy
 from copdt_jax.synthetic import synthetic_task
-from test_pipeline_policy import TASKS, _episode, _log, tiny_cfg
+from test_pipeline_policy import _episode, _log
 from train import finetune, pipeline
 
 QUIET = dict(progress=False, report=lambda s: None)
 
 
 @pytest.fixture(scope="module")
-def base(tmp_path_factory):
-    d = tmp_path_factory.mktemp("data")
-    files = [str(dsrl_io.write_dataset(d / f"{t}.hdf5", *synthetic_task(i, t, g, o, a, 40, 24)[::-1]))
-             for i, (t, g, o, a) in enumerate(TASKS)]
-    model_dir = pipeline.train_copdt(tiny_cfg(), files, tmp_path_factory.mktemp("pre"), **QUIET)
-    const, data = synthetic_task(7, "A3", "A", 6, 2, 40, 24)  # a new task of environment A
-    new = dsrl_io.write_dataset(d / "A3.hdf5", data, const)
+def base(tiny_trained, tmp_path_factory):
+    """The pretrained tiny model of the pipeline tests (conftest), and a new task of its environment A."""
+    out, pre = tiny_trained
+    const, data = synthetic_task(7, "A3", "A", 6, 2, 40, 24)
+    new = dsrl_io.write_dataset(tmp_path_factory.mktemp("new") / "A3.hdf5", data, const)
     budget = float(np.median(dsrl_io.episode_returns(data)[1]))
-    return model_dir, pipeline.load_model(model_dir), new, budget
+    return out / "model", pre, new, budget
 
 
 @pytest.fixture(scope="module")
@@ -131,7 +130,7 @@ def test_bad_inputs_are_refused_and_nothing_is_overwritten(base, tuned, tmp_path
         finetune.finetune_copdt(model_dir, new, tmp_path / "e", method="adapter", **QUIET)
 
 
-def test_cli_finetune(base, tmp_path, capsys):
+def test_cli_finetune(base, tiny_data_files, tmp_path, capsys):
     from train import cli
 
     model_dir, _, new, budget = base
@@ -142,5 +141,6 @@ def test_cli_finetune(base, tmp_path, capsys):
     assert json.loads((tmp_path / "run" / "finetune.json").read_text())["lora"]["rank"] == 2
     assert cli.main(args + ["--out", str(tmp_path / "run")]) == 2  # not empty, no --resume
     assert "already holds a run" in capsys.readouterr().err
-    assert cli.main(args[:3] + ["--data", str(new.parent), "--out", str(tmp_path / "x")]) == 2
+    several = pathlib.Path(tiny_data_files[0]).parent  # the pretraining data: three files
+    assert cli.main(args[:3] + ["--data", str(several), "--out", str(tmp_path / "x")]) == 2
     assert "one dataset file" in capsys.readouterr().err

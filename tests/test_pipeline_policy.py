@@ -11,44 +11,10 @@ import numpy as np
 import pytest
 
 from copdt_jax import config as C
-from copdt_jax import dsrl_io
 from copdt_jax.checkpoint import Checkpointer
 from copdt_jax.policy import EpisodeInput, make_policy
-from copdt_jax.synthetic import synthetic_task
+from tiny_pretrained import TASKS, tiny_cfg  # noqa: F401  (also imported from here by other tests)
 from train import pipeline
-
-TASKS = [("A1", "A", 6, 2), ("A2", "A", 6, 2), ("B1", "B", 4, 3)]
-
-
-def tiny_cfg(steps=100, lr=1e-3):
-    opt = C.OptimConfig(learning_rate=lr, warmup_steps=10)
-    return C.CoPDTConfig(
-        codec=C.CodecConfig(state_dim=4, action_dim=2, hidden=(32,), steps=steps, batch_size=64, optim=opt),
-        prompt=C.PromptConfig(z_dim=4, encoder_hidden=(32,), decoder_hidden=(32,), prompt_len=30,
-                              prompts_per_task=2, steps=steps, batch_size=32, optim=opt),
-        cprtg=C.CPRTGConfig(state_head_dim=8, state_head_hidden=(16,), hidden=(32,)),
-        dt=C.DTConfig(embed_dim=32, num_layers=1, num_heads=2, context_len=5, state_head_dim=8,
-                      state_head_hidden=(16,), action_head_dim=4, action_head_hidden=(16,), action_out_hidden=(16,),
-                      max_timestep=40, steps=2 * steps, batch_size=16, optim=opt),
-        deploy=C.DeployConfig(num_rtg_samples=64),
-        updates_per_call=50)
-
-
-@pytest.fixture(scope="module")
-def data_files(tmp_path_factory):
-    d = tmp_path_factory.mktemp("data")
-    files = []
-    for i, (task, group, obs, act) in enumerate(TASKS):
-        const, data = synthetic_task(i, task, group, obs, act, 40, 24)
-        files.append(str(dsrl_io.write_dataset(d / f"{task}.hdf5", data, const)))
-    return files
-
-
-@pytest.fixture(scope="module")
-def trained(data_files, tmp_path_factory):
-    out = tmp_path_factory.mktemp("run")
-    model_dir = pipeline.train_copdt(tiny_cfg(), data_files, out, progress=False, report=lambda s: None)
-    return out, pipeline.load_model(model_dir)
 
 
 def _log(out, stage):
@@ -56,8 +22,8 @@ def _log(out, stage):
     return list(csv.DictReader(open(out / "logs" / f"{stage}.csv")))
 
 
-def test_losses_fall_and_logs_written(trained):
-    out, model = trained
+def test_losses_fall_and_logs_written(tiny_trained):
+    out, model = tiny_trained
     for stage, key in (("codecs", "codec_loss"), ("prompt", "prompt_loss"), ("policy", "nll")):
         rows = _log(out, stage)
         first, last = float(rows[0][key]), float(rows[-1][key])
@@ -86,8 +52,8 @@ def _rollout_actions(model, params, ep, keys, obs_seq, costs):
     return np.stack(out), state
 
 
-def test_act_under_vmap_equals_python_loop(trained):
-    _, model = trained
+def test_act_under_vmap_equals_python_loop(tiny_trained):
+    _, model = tiny_trained
     init, act = make_policy(model.networks, model.config, model.deploy["obs_mask"], model.deploy["act_mask"])
     n, t_len = 3, 7
     rng = np.random.default_rng(0)
@@ -112,10 +78,10 @@ def test_act_under_vmap_equals_python_loop(trained):
     np.testing.assert_allclose(np.asarray(states.cost_to_go), 10.0 - np.asarray(costs[:, 1:].sum(1)))
 
 
-def test_rtg_token_clipped_to_data_support(trained):
+def test_rtg_token_clipped_to_data_support(tiny_trained):
     """A q_phi pushed far off (output bias + 1e3) yields RTG tokens equal to the data's highest token at each
     timestep (stored in the model); with clip_rtg_to_support off the token is the raw, huge quantile."""
-    _, model = trained
+    _, model = tiny_trained
     low, high = model.deploy["rtg_low"], model.deploy["rtg_high"]
     chex.assert_shape((low, high), (3, model.config.dt.max_timestep + 1))
     assert np.all(np.asarray(low) <= np.asarray(high))
@@ -137,8 +103,8 @@ def test_rtg_token_clipped_to_data_support(trained):
     assert np.all(np.asarray(state.rtg[-n:]) > 100.0)
 
 
-def test_model_save_restore_gives_identical_actions(trained, tmp_path):
-    out, model = trained
+def test_model_save_restore_gives_identical_actions(tiny_trained, tmp_path):
+    out, model = tiny_trained
     again = pipeline.load_model(out / "model")
     ep = _episode(model, "B1")
     keys = jax.random.split(jax.random.PRNGKey(1), 5)
@@ -151,10 +117,9 @@ def test_model_save_restore_gives_identical_actions(trained, tmp_path):
     assert np.all(a3[:, 2] == 0.0)
 
 
-def test_resume_equals_uninterrupted(data_files, tmp_path, monkeypatch):
-    cfg = tiny_cfg(steps=100)
-    ref_dir = pipeline.train_copdt(cfg, data_files, tmp_path / "ref", progress=False, report=lambda s: None)
-    ref = pipeline.load_model(ref_dir)
+def test_resume_equals_uninterrupted(tiny_data_files, tiny_trained, tmp_path, monkeypatch):
+    cfg = tiny_cfg()  # the configuration of `tiny_trained`, the uninterrupted reference
+    _, ref = tiny_trained
 
     calls = {"n": 0}
     real_log = pipeline._Logger.log
@@ -168,34 +133,34 @@ def test_resume_equals_uninterrupted(data_files, tmp_path, monkeypatch):
 
     monkeypatch.setattr(pipeline._Logger, "log", crashing_log)
     with pytest.raises(KeyboardInterrupt):
-        pipeline.train_copdt(cfg, data_files, tmp_path / "run", progress=False, report=lambda s: None,
+        pipeline.train_copdt(cfg, tiny_data_files, tmp_path / "run", progress=False, report=lambda s: None,
                              checkpoint_every=1)
     monkeypatch.setattr(pipeline._Logger, "log", real_log)
     assert Checkpointer(tmp_path / "run" / "checkpoints" / "policy").latest_step() == 50
     with pytest.raises(FileExistsError, match="resume"):
-        pipeline.train_copdt(cfg, data_files, tmp_path / "run", progress=False, report=lambda s: None)
-    resumed = pipeline.load_model(pipeline.train_copdt(cfg, data_files, tmp_path / "run", resume=True,
+        pipeline.train_copdt(cfg, tiny_data_files, tmp_path / "run", progress=False, report=lambda s: None)
+    resumed = pipeline.load_model(pipeline.train_copdt(cfg, tiny_data_files, tmp_path / "run", resume=True,
                                                        progress=False, report=lambda s: None))
     for a, b in zip(jax.tree.leaves(ref.params), jax.tree.leaves(resumed.params)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)
 
 
-def test_nonfinite_loss_stops_with_clear_error(data_files, tmp_path):
+def test_nonfinite_loss_stops_with_clear_error(tiny_data_files, tmp_path):
     cfg = tiny_cfg(steps=100)
     cfg = cfg.replace(prompt=dataclasses.replace(cfg.prompt, optim=C.OptimConfig(learning_rate=float("nan"))))
     with pytest.raises(pipeline.TrainingDiverged, match="prompt"):
-        pipeline.train_copdt(cfg, data_files, tmp_path / "run", progress=False, report=lambda s: None)
+        pipeline.train_copdt(cfg, tiny_data_files, tmp_path / "run", progress=False, report=lambda s: None)
     # The finished codec stage's checkpoint is intact and no model was written.
     assert Checkpointer(tmp_path / "run" / "checkpoints" / "codecs").latest_step() == 100
     assert not (tmp_path / "run" / "model").exists()
 
 
-def test_prompt_cdt_variant_trains_and_reads_its_segment(data_files, tmp_path):
+def test_prompt_cdt_variant_trains_and_reads_its_segment(tiny_data_files, tmp_path):
     """Prompt-CDT (prompt mode "segment"): no prompt stage; the DT learns with a K-step prompt segment as prefix
     tokens; deployment under vmap equals a loop, and the action depends on the segment."""
     cfg = C.variant(tiny_cfg(steps=60), "prompt_cdt")
     assert cfg.prompt.mode == "segment" and cfg.cprtg.mode == "fixed"
-    model = pipeline.load_model(pipeline.train_copdt(cfg, data_files, tmp_path / "run", progress=False,
+    model = pipeline.load_model(pipeline.train_copdt(cfg, tiny_data_files, tmp_path / "run", progress=False,
                                                      report=lambda s: None))
     assert not (tmp_path / "run" / "checkpoints" / "prompt").exists() and model.params["prompt_encoder"] == {}
     nll = [float(r["nll"]) for r in _log(tmp_path / "run", "policy")]
