@@ -55,16 +55,8 @@ def tiny_cfg() -> C.CoPDTConfig:
 
 def write_data(directory) -> list[str]:
     """The tasks' synthetic DSRL files in `directory` (called by the test process)."""
-    from copdt_jax import dsrl_io
-    from copdt_jax.synthetic import synthetic_task
-
-    directory = pathlib.Path(directory)
-    directory.mkdir(parents=True, exist_ok=True)
-    files = []
-    for i, (task, group, obs, act) in enumerate(TASKS):
-        const, data = synthetic_task(i, task, group, obs, act, EPISODE_LENGTH, N_TRAJ)
-        files.append(str(dsrl_io.write_dataset(directory / f"{task}.hdf5", data, const)))
-    return files
+    from tiny_pretrained import write_data as write_synthetic
+    return write_synthetic(directory, TASKS, EPISODE_LENGTH, N_TRAJ)
 
 
 def flatten(tree, prefix: str) -> dict:

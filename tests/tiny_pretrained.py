@@ -25,10 +25,13 @@ def tiny_cfg(steps=100, lr=1e-3):
         updates_per_call=50)
 
 
-def write_data(d: pathlib.Path) -> list[str]:
-    """The three synthetic tasks (40 trajectories of 24 steps each) as DSRL files in `d`."""
+def write_data(d, tasks=TASKS, episode_length: int = 40, n_traj: int = 24) -> list[str]:
+    """Synthetic DSRL files, one per task of `tasks` ((task, env group, obs_dim, act_dim); n_traj
+    trajectories of episode_length steps each), in the directory `d` (made if missing); returns their paths."""
+    d = pathlib.Path(d)
+    d.mkdir(parents=True, exist_ok=True)
     files = []
-    for i, (task, group, obs, act) in enumerate(TASKS):
-        const, data = synthetic_task(i, task, group, obs, act, 40, 24)
+    for i, (task, group, obs, act) in enumerate(tasks):
+        const, data = synthetic_task(i, task, group, obs, act, episode_length, n_traj)
         files.append(str(dsrl_io.write_dataset(d / f"{task}.hdf5", data, const)))
     return files
