@@ -70,6 +70,24 @@ def validate_budgets(budgets: Sequence) -> tuple[float, ...]:
     return tuple(out)
 
 
+def validate_beta_ends(beta_ends: Sequence) -> tuple[float, ...]:
+    """beta_end values (Eq. 10: the quantile level the schedule ends at) as floats in [0, 1], each once."""
+    out = []
+    for b in beta_ends:
+        try:
+            v = float(b)
+        except (TypeError, ValueError):
+            raise ValueError(f"beta_end {b!r} is not a number") from None
+        if not 0.0 <= v <= 1.0:
+            raise ValueError(f"beta_end {b!r} must be a quantile level in [0, 1]")
+        if v in out:
+            raise ValueError(f"beta_end {v} is given twice")
+        out.append(v)
+    if not out:
+        raise ValueError("no beta_end values given")
+    return tuple(out)
+
+
 def target_returns(model, task_index: int, budgets: Sequence[float]) -> np.ndarray:
     """Hand-set RTG targets (cprtg.mode "fixed": W/o CP, MTCDT) re-derived from the data: the best reward
     return among the task's trajectories with cost return <= budget (the best overall if none is)."""
@@ -124,17 +142,20 @@ def _hashable(x) -> tuple:
 
 
 def evaluate(model, opts: EvalOptions = EvalOptions(), report_fn: Callable[[str], None] = print,
-             mesh=None) -> list[dict]:
+             mesh=None, beta_ends: Sequence[float] | None = None) -> list[dict]:
     """Runs the protocol; returns one row per episode (see `eval.report.episode_rows`).
 
     mesh: the `jax.sharding.Mesh` whose devices share the episodes (`copdt_jax.sharding.make_mesh`);
     None: all visible devices. The returns do not depend on the device count.
+    beta_ends: several beta_end values evaluated together, their episodes in the same batches (rows in
+    this order; each value sees the same episode keys); None: opts.beta_end, else the model's.
     """
     budgets = validate_budgets(opts.budgets)
     if opts.env_batching not in ENV_BATCHING:
         raise ValueError(f"env_batching must be one of {ENV_BATCHING}, got {opts.env_batching!r}")
     mesh = sharding.make_mesh() if mesh is None else mesh
     cfg = _deploy_config(model, opts)
+    betas = np.asarray(validate_beta_ends((cfg.deploy.beta_end,) if beta_ends is None else beta_ends), np.float64)
     names = opts.tasks or tuple(t.task for t in model.tasks)
     rows = []
     for name in names:
@@ -153,20 +174,21 @@ def evaluate(model, opts: EvalOptions = EvalOptions(), report_fn: Callable[[str]
                        # RTG-token support (models saved before it existed have none: no clip)
                        **{k: model.deploy[k][m] if k in model.deploy else None
                           for k in ("rtg_low", "rtg_high")}}
-        grid_b, grid_s, grid_e = (g.ravel() for g in np.meshgrid(
-            np.arange(len(budgets)), np.asarray(opts.seeds), np.arange(opts.episodes), indexing="ij"))
+        grid_k, grid_b, grid_s, grid_e = (g.ravel() for g in np.meshgrid(
+            np.arange(len(betas)), np.arange(len(budgets)), np.asarray(opts.seeds), np.arange(opts.episodes),
+            indexing="ij"))
         budget_vals = np.asarray(budgets, np.float32)[grid_b]
         targets = target_returns(model, m, budgets)[grid_b]
         keys = jax.vmap(lambda s, b, e: jax.random.fold_in(jax.random.fold_in(jax.random.fold_in(
             jax.random.PRNGKey(s), m), b), e))(jnp.asarray(grid_s), jnp.asarray(grid_b), jnp.asarray(grid_e))
         inputs = {"budget": jnp.asarray(budget_vals), "target_return": jnp.asarray(targets),
-                  "beta_end": jnp.full(budget_vals.shape, cfg.deploy.beta_end, jnp.float32)}
+                  "beta_end": jnp.asarray(betas[grid_k], jnp.float32)}
         t0 = time.perf_counter()
         stats = run_in_chunks(rollout, task_params, inputs, keys, opts.max_parallel, mesh=mesh)
         dt = time.perf_counter() - t0
         rows += report.episode_rows(name, budget_vals, grid_s, grid_e, stats.reward_return, stats.cost_return,
                                     stats.length, rmin=const.rmin, rmax=const.rmax, action_mode=cfg.deploy.action,
-                                    beta_end=cfg.deploy.beta_end)
+                                    beta_end=betas[grid_k])
         report_fn(f"[eval] {name}: {len(keys)} episodes x {length} steps on {sharding.device_count(mesh)} device(s) "
                   f"in {dt:.1f} s (compile included), "
                   f"mean cost {np.mean(stats.cost_return):.1f}, mean return {np.mean(stats.reward_return):.1f}")
@@ -175,12 +197,16 @@ def evaluate(model, opts: EvalOptions = EvalOptions(), report_fn: Callable[[str]
 
 def beta_sweep(model, beta_ends: Sequence[float], opts: EvalOptions = EvalOptions(),
                report_fn: Callable[[str], None] = print, mesh=None) -> list[dict]:
-    """Normalised reward/cost per task for each beta_end (paper Fig. 7), without retraining. beta_end is an
-    input of the rollout, so the sweep compiles once; every beta_end sees the same episode keys."""
+    """Normalised reward/cost per task for each beta_end (paper Fig. 7), without retraining.
+
+    beta_end is an input of the rollout, so every beta_end runs in the same batches of one compiled rollout
+    (`evaluate(..., beta_ends=)`), on the same episode keys.
+    """
+    betas = validate_beta_ends(beta_ends)
+    rows = evaluate(model, opts, report_fn, mesh=mesh, beta_ends=betas)
     points = []
-    for b in beta_ends:
-        rows = evaluate(model, dataclasses.replace(opts, beta_end=float(b)), report_fn, mesh=mesh)
-        for t in report.summarize(rows)["per_task"]:
-            points.append(dict(task=t["task"], beta_end=float(b), normalized_reward=t["normalized_reward"],
+    for b in betas:
+        for t in report.summarize([r for r in rows if r["beta_end"] == b])["per_task"]:
+            points.append(dict(task=t["task"], beta_end=b, normalized_reward=t["normalized_reward"],
                                normalized_cost=t["normalized_cost"]))
     return points

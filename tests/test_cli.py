@@ -49,6 +49,9 @@ def test_bad_arguments_fail_with_one_line_and_touch_nothing(run, tmp_path, capsy
     with pytest.raises(SystemExit):  # argparse: a budget must be positive
         cli.main(["eval", str(model), "--budgets", "-5"])
     assert "positive" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # a beta_end is a quantile level
+        cli.main(["sweep", str(model), "--beta-ends", "0.5", "1.5"])
+    assert "quantile level in [0, 1]" in capsys.readouterr().err
     assert cli.main(["train", "--data", str(tmp_path / "missing.hdf5"), "--out", str(tmp_path / "r")]) == 2
     assert "missing.hdf5" in capsys.readouterr().err
     assert cli.main(["train", "--data", str(DATA), "--out", str(run), "--steps-scale", "0.002", "--no-progress"]) == 2

@@ -93,15 +93,25 @@ def test_beta_sweep_compiles_once_and_each_beta_is_the_configured_one(model):
     opts = evaluator.EvalOptions(budgets=(5.0, 20.0), seeds=(0,), episodes=2, episode_length=LENGTH, max_parallel=3)
     evaluator.evaluate(model, opts, report_fn=lambda s: None)
     compiles = []
-    listener = lambda event, duration, **kw: compiles.append(event) if "backend_compile" in event else None
+    listener = lambda event, duration, fun_name="", **kw: (
+        compiles.append(fun_name) if event == "/jax/core/compile/backend_compile_duration" else None)
     jax.monitoring.register_event_duration_secs_listener(listener)
     try:
         rows = {b: evaluator.evaluate(model, dataclasses.replace(opts, beta_end=b), report_fn=lambda s: None)
                 for b in (0.05, 0.95)}
+        assert compiles == []  # the same shapes: nothing at all compiles again
+        together = evaluator.evaluate(model, opts, report_fn=lambda s: None, beta_ends=(0.05, 0.95))
     finally:
         jax.monitoring.unregister_event_duration_listener(listener)
-    assert compiles == []
+    # Twice the episodes: only host-side helpers of the new length compile, not the rollout (jit(episode)).
+    assert not [f for f in compiles if "episode" in f], compiles
     assert all(r["beta_end"] == b for b, rs in rows.items() for r in rs)
+    # Both beta_ends in the same batches (the sweep's way) give each one's own evaluation, row for row.
+    apart = rows[0.05] + rows[0.95]
+    assert [{k: r[k] for k in ("budget", "seed", "episode", "beta_end")} for r in together] == \
+        [{k: r[k] for k in ("budget", "seed", "episode", "beta_end")} for r in apart]
+    np.testing.assert_allclose([[r["reward_return"], r["cost_return"], r["length"]] for r in together],
+                               [[r["reward_return"], r["cost_return"], r["length"]] for r in apart], rtol=1e-6, atol=1e-6)
     # The deployment step with beta_end as an episode input equals the one with beta_end in its config (a
     # constant of the graph): the same RTG tokens (the beta_t-quantiles, Eq. 10) and actions, step by step.
     # (The returns above cannot show it: the scaled-up action head saturates the actions.)
@@ -135,6 +145,13 @@ def test_bad_budgets_and_unknown_task(model):
         evaluator.validate_budgets([10, -1])
     with pytest.raises(ValueError, match="not a number"):
         evaluator.validate_budgets(["ten"])
+    assert evaluator.validate_beta_ends([0, "0.5", 1]) == (0.0, 0.5, 1.0)
+    for bad, match in (([1.2], "in \\[0, 1\\]"), ([-0.1], "in \\[0, 1\\]"), (["high"], "not a number"),
+                       ([0.5, 0.5], "twice"), ([], "no beta_end")):
+        with pytest.raises(ValueError, match=match):
+            evaluator.validate_beta_ends(bad)
+    with pytest.raises(ValueError, match="beta_end 2.0"):
+        evaluator.evaluate(model, evaluator.EvalOptions(beta_end=2.0), report_fn=lambda s: None)
     with pytest.raises(ValueError, match="env_batching"):
         evaluator.evaluate(model, evaluator.EvalOptions(env_batching="pmap"), report_fn=lambda s: None)
     with pytest.raises(KeyError, match="not in this model"):

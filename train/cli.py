@@ -87,6 +87,17 @@ def _is_primary() -> bool:
     return jax.process_index() == 0
 
 
+def _quantile_level(s: str) -> float:
+    """A beta_end (Eq. 10): a quantile level in [0, 1]."""
+    try:
+        v = float(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{s!r} is not a number") from None
+    if not 0.0 <= v <= 1.0:
+        raise argparse.ArgumentTypeError(f"{s!r} must be a quantile level in [0, 1]")
+    return v
+
+
 def _positive_float(s: str) -> float:
     try:
         v = float(s)
@@ -242,7 +253,7 @@ def _add_eval_args(p, episodes=20, seeds=(0, 1, 2), with_out=True):
     p.add_argument("--episodes", type=int, default=episodes, help=f"episodes per (task, budget, seed) (default {episodes})")
     p.add_argument("--seeds", type=int, nargs="+", default=list(seeds), help="evaluation seeds")
     p.add_argument("--tasks", nargs="+", help="tasks to evaluate (default: all of the model's)")
-    p.add_argument("--beta-end", type=float, help="override beta_end of Eq. 10 (lower = more conservative)")
+    p.add_argument("--beta-end", type=_quantile_level, help="override beta_end of Eq. 10 (lower = more conservative)")
     p.add_argument("--action", choices=("mean", "sample"), help="Gaussian mean (OSRL) or a sample (Algorithm 2)")
     p.add_argument("--rtg-samples", type=int, help="X, the number of q_phi samples per step")
     p.add_argument("--max-parallel", type=int, default=4096, help="episodes run at once (memory bound)")
@@ -319,7 +330,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("sweep", help="beta_end sweep without retraining (paper Fig. 7)")
     s.add_argument("model")
-    s.add_argument("--beta-ends", type=float, nargs="+", default=[0.5, 0.6, 0.7, 0.8, 0.9])
+    s.add_argument("--beta-ends", type=_quantile_level, nargs="+", default=[0.5, 0.6, 0.7, 0.8, 0.9],
+                   help="beta_end values, evaluated together in one compiled rollout (default 0.5 ... 0.9)")
     _add_eval_args(s, episodes=5, seeds=(0,))
     _add_device_args(s)
     s.set_defaults(func=cmd_sweep)
