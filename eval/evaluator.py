@@ -55,37 +55,34 @@ class EvalOptions:
     env_batching: str = "vmap"
 
 
-def validate_budgets(budgets: Sequence) -> tuple[float, ...]:
+def _validate_numbers(values: Sequence, what: str, plural: str, accept: Callable[[float], bool],
+                      expected: str, unique: bool = False) -> tuple[float, ...]:
+    """`values` as floats, each accepted by `accept` (else a ValueError naming the value and `expected`)."""
     out = []
-    for b in budgets:
+    for x in values:
         try:
-            v = float(b)
+            v = float(x)
         except (TypeError, ValueError):
-            raise ValueError(f"budget {b!r} is not a number") from None
-        if not np.isfinite(v) or v <= 0:
-            raise ValueError(f"budget {b!r} must be a positive number")
+            raise ValueError(f"{what} {x!r} is not a number") from None
+        if not accept(v):
+            raise ValueError(f"{what} {x!r} must be {expected}")
+        if unique and v in out:
+            raise ValueError(f"{what} {v} is given twice")
         out.append(v)
     if not out:
-        raise ValueError("no budgets given")
+        raise ValueError(f"no {plural} given")
     return tuple(out)
+
+
+def validate_budgets(budgets: Sequence) -> tuple[float, ...]:
+    """Cost budgets as positive finite floats."""
+    return _validate_numbers(budgets, "budget", "budgets", lambda v: np.isfinite(v) and v > 0, "a positive number")
 
 
 def validate_beta_ends(beta_ends: Sequence) -> tuple[float, ...]:
     """beta_end values (Eq. 10: the quantile level the schedule ends at) as floats in [0, 1], each once."""
-    out = []
-    for b in beta_ends:
-        try:
-            v = float(b)
-        except (TypeError, ValueError):
-            raise ValueError(f"beta_end {b!r} is not a number") from None
-        if not 0.0 <= v <= 1.0:
-            raise ValueError(f"beta_end {b!r} must be a quantile level in [0, 1]")
-        if v in out:
-            raise ValueError(f"beta_end {v} is given twice")
-        out.append(v)
-    if not out:
-        raise ValueError("no beta_end values given")
-    return tuple(out)
+    return _validate_numbers(beta_ends, "beta_end", "beta_end values", lambda v: 0.0 <= v <= 1.0,
+                             "a quantile level in [0, 1]", unique=True)
 
 
 def target_returns(model, task_index: int, budgets: Sequence[float]) -> np.ndarray:
