@@ -35,12 +35,11 @@ def model(tmp_path_factory):
     return pipeline.load_model(pipeline.save_model(d / "model", cfg, nets, params, bank, info))
 
 
-def sequential_returns(model, budgets, seeds, episodes, cfg=None):
-    """Plain Python loop over episodes and steps, reproducing the evaluator's key layout (cfg: in place of
-    the model's config)."""
+def sequential_returns(model, budgets, seeds, episodes):
+    """Plain Python loop over episodes and steps, reproducing the evaluator's key layout."""
     env = envs.make(TASK)
     reset, step = jax.jit(env.reset), jax.jit(env.step)
-    init, act = make_policy(model.networks, cfg or model.config, model.deploy["obs_mask"], model.deploy["act_mask"])
+    init, act = make_policy(model.networks, model.config, model.deploy["obs_mask"], model.deploy["act_mask"])
     init, act = jax.jit(init), jax.jit(act)
     prompt = jax.tree.map(lambda x: x[0], model.deploy["prompts"])
     out = []

@@ -88,14 +88,12 @@ def _is_primary() -> bool:
 
 
 def _quantile_level(s: str) -> float:
-    """A beta_end (Eq. 10): a quantile level in [0, 1]."""
+    """A beta_end (Eq. 10): a quantile level in [0, 1] (`eval.evaluator.validate_beta_ends`)."""
+    from eval.evaluator import validate_beta_ends
     try:
-        v = float(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{s!r} is not a number") from None
-    if not 0.0 <= v <= 1.0:
-        raise argparse.ArgumentTypeError(f"{s!r} must be a quantile level in [0, 1]")
-    return v
+        return validate_beta_ends([s])[0]
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def _positive_float(s: str) -> float:
