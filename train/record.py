@@ -46,10 +46,13 @@ from train.snapshots import list_snapshots, load_snapshot
 _STEP_KEYS = ("observations", "next_observations", "actions", "rewards", "costs", "terminals", "timeouts")
 
 
-def make_recording_episode_fn(env, act, episode_length: int, chunk: int = 50):
+def make_recording_episode_fn(env, act, episode_length: int, chunk: int = 50, sees_cost: bool = False):
     """`episode(params, key) -> dict of [T, ...] arrays + "valid" [T]` for ONE episode of
     `act(params, obs, t, key) -> action`: DSRL's step keys, recorded up to and including the first done
     (later steps are masked by "valid"; their other entries are zeros or the frozen state).
+
+    sees_cost: act is `act(params, obs, t, key, cost_so_far)`, with the episode's cost return before step t
+    (what a budget-spending switch needs, `make_episode_fn`).
 
     The time loop is `copdt_jax.loops.scan_while` (chunks of `chunk` steps; it stops once the episode has
     ended, under vmap once every episode of the batch has), so batches of terminating tasks (Hopper,
@@ -63,48 +66,93 @@ def make_recording_episode_fn(env, act, episode_length: int, chunk: int = 50):
         state = env.reset(key_reset)
 
         def step(carry, xs):
-            state, alive = carry
+            state, alive, spent = carry
             key_t, t = xs
-            action = act(params, state.obs, t, key_t)
+            action = act(params, state.obs, t, key_t, spent) if sees_cost else act(params, state.obs, t, key_t)
             nstate = env.step(state, action)
             term = nstate.done > 0
             out = {"observations": task_obs(state.obs), "next_observations": task_obs(nstate.obs), "actions": action,
                    "rewards": nstate.reward, "costs": nstate.info["cost"], "terminals": term,
                    "timeouts": ~term & (t == episode_length - 1), "valid": alive}
             state = jax.tree.map(lambda n, o: jnp.where(alive, n, o), nstate, state)
-            return (state, alive & ~term), out
+            spent = spent + jnp.where(alive, nstate.info["cost"], 0.0).astype(spent.dtype)
+            return (state, alive & ~term, spent), out
 
         xs = (jax.random.split(key_steps, episode_length), jnp.arange(episode_length))
-        _, out = loops.scan_while(step, (state, jnp.array(True)), xs, alive=lambda c: c[1], chunk=chunk)
+        carry = (state, jnp.array(True), jnp.zeros((), jnp.float32))
+        _, out = loops.scan_while(step, carry, xs, alive=lambda c: c[1], chunk=chunk)
         return out
 
     return episode
 
 
-def make_episode_fn(env, networks: nets.Networks, episode_length: int, obs_clip: float = 10.0):
+@dataclasses.dataclass(frozen=True)
+class SpendSwitch:
+    """Budget-spending episodes (our addition to DSRL's recipe, for tasks whose cost-limited agents all hover at
+    the limit, so that the best safe reward hardly rises with the budget: the velocity tasks).
+
+    Besides its `episodes_per_snapshot` plain episodes, every snapshot and noise level gets `episodes` more in
+    which the `spender` (a plain behaviour snapshot, e.g. an unconstrained runner, acting on the task's
+    observation with the same action noise) acts while the episode's cost so far is below an allowance b, and
+    the snapshot from then on: the cost of such an episode is about b (plus what the snapshot spends), spent at
+    the spender's reward rate. Episode m of the `episodes` gets b = allowance_max * (m + 1) / episodes."""
+    spender: pathlib.Path        # the spender's snapshot file (.npz)
+    episodes: int
+    allowance_max: float
+
+    def allowances(self, episodes_per_snapshot: int) -> np.ndarray:
+        """Allowance of every episode index of a snapshot and noise level: 0 (never the spender) for the plain
+        episodes, then the switch episodes' ladder."""
+        ladder = self.allowance_max * np.arange(1, self.episodes + 1) / self.episodes
+        return np.concatenate([np.zeros(episodes_per_snapshot), ladder]).astype(np.float32)
+
+
+def make_episode_fn(env, networks: nets.Networks, episode_length: int, obs_clip: float = 10.0,
+                    spender: tuple[nets.Networks, float] | None = None):
     """`episode(actor_params, norm, noise, key) -> dict of [T, ...] arrays + "valid" [T]` for ONE episode of
-    a behaviour snapshot (with action noise `noise`)."""
+    a behaviour snapshot (with action noise `noise`).
+
+    spender: (networks, obs_clip) of a `SpendSwitch` spender; the episode is then
+    `episode(actor_params, norm, noise, key, (spender actor params, spender normaliser, allowance))`."""
     policy = nets.make_inference_fn(networks, obs_clip)
-    episode = make_recording_episode_fn(
-        env, lambda p, obs, t, key: policy(p[0], p[1], obs, key, p[2]), episode_length)
-    return lambda actor_params, norm, noise, key: episode((actor_params, norm, noise), key)
+    if spender is None:
+        episode = make_recording_episode_fn(
+            env, lambda p, obs, t, key: policy(p[0], p[1], obs, key, p[2]), episode_length)
+        return lambda actor_params, norm, noise, key: episode((actor_params, norm, noise), key)
+    spend_policy = nets.make_inference_fn(*spender)
+    task_obs = getattr(env, "task_observation", lambda obs: obs)
+
+    def act(p, obs, t, key, spent):
+        actor_params, norm, noise, (sp_params, sp_norm, allowance) = p
+        own = policy(actor_params, norm, obs, key, noise)
+        first = spend_policy(sp_params, sp_norm, task_obs(obs), key, noise)
+        return jnp.where(spent < allowance, first, own)
+
+    episode = make_recording_episode_fn(env, act, episode_length, sees_cost=True)
+    return lambda actor_params, norm, noise, key, spend: episode((actor_params, norm, noise, spend), key)
 
 
-def make_group_rollout(env, networks, episode_length, obs_clip, num_noise, episodes_per_snapshot):
-    """Jitted (stacked actor params [G], norms [G], snapshot ids [G], noise [K], seed) -> arrays [G, K, E, T]."""
-    episode = make_episode_fn(env, networks, episode_length, obs_clip)
+def make_group_rollout(env, networks, episode_length, obs_clip, num_noise, episodes_per_snapshot, spender=None):
+    """Jitted (stacked actor params [G], norms [G], snapshot ids [G], noise [K], seed, spend) -> arrays
+    [G, K, E, T]; spend is None, or with `spender` (see `make_episode_fn`) (spender actor params, spender
+    normaliser, allowances [E])."""
+    episode = make_episode_fn(env, networks, episode_length, obs_clip, spender)
 
-    def one_snapshot(actor_params, norm, snap_id, noise, seed):
+    def one_snapshot(actor_params, norm, snap_id, noise, seed, spend):
         base = jax.random.fold_in(jax.random.PRNGKey(seed), snap_id)
 
         def one_noise(k, sigma):
             keys = jax.vmap(lambda e: jax.random.fold_in(jax.random.fold_in(base, k), e))(
                 jnp.arange(episodes_per_snapshot))
-            return jax.vmap(episode, in_axes=(None, None, None, 0))(actor_params, norm, sigma, keys)
+            if spend is None:
+                return jax.vmap(episode, in_axes=(None, None, None, 0))(actor_params, norm, sigma, keys)
+            sp_params, sp_norm, allowances = spend
+            return jax.vmap(lambda key, b: episode(actor_params, norm, sigma, key, (sp_params, sp_norm, b)))(
+                keys, allowances)
 
         return jax.vmap(one_noise)(jnp.arange(num_noise), noise)
 
-    return jax.jit(jax.vmap(one_snapshot, in_axes=(0, 0, 0, None, None)))
+    return jax.jit(jax.vmap(one_snapshot, in_axes=(0, 0, 0, None, None, None)))
 
 
 def grid_filter(costs, rewards, *, bins: tuple[int, int] = (60, 50), max_per_bin: int = 10,
@@ -162,6 +210,11 @@ def file_sha256(path: pathlib.Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
+def snapshot_entry(path: pathlib.Path) -> dict:
+    """How a manifest names a snapshot: its directory, file name and SHA-256."""
+    return {"dir": str(path.parent), "file": path.name, "sha256": file_sha256(path)}
+
+
 SOFTWARE = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "brax", "flax")
 
 
@@ -210,15 +263,41 @@ def policy_kind(meta: dict) -> tuple:
             saute_budgets(meta.get("config", {})))
 
 
+def load_spender(spend: SpendSwitch, spec, env):
+    """((networks, obs_clip), (actor params, normaliser)) of a `SpendSwitch`'s spender, checked against the task:
+    a plain agent (a Sauté agent's policy needs its budget feature) of this task, with its observation and
+    action sizes. Errors name the snapshot file."""
+    path = pathlib.Path(spend.spender)
+    if path.suffix != ".npz" or not path.is_file():
+        raise FileNotFoundError(f"spender {path}: not a snapshot file (want a snapshot_*.npz of a behaviour run)")
+    if spend.episodes < 1 or not spend.allowance_max > 0:
+        raise ValueError(f"spender {path}: want at least one spending episode and an allowance > 0, got "
+                         f"{spend.episodes} episodes and allowance {spend.allowance_max}")
+    arrays, meta = load_snapshot(path)
+    want = {"task": spec.name, "observation_size": int(env.observation_size), "action_size": int(env.action_size)}
+    for key, value in want.items():
+        if meta[key] != value:
+            raise ValueError(f"spender {path}: its {key} is {meta[key]!r}; the task {spec.name!r} needs {value!r}")
+    if saute_budgets(meta.get("config", {})) is not None:
+        raise ValueError(f"spender {path}: a Sauté agent (its policy needs the budget feature); the spender must "
+                         f"be a plain agent")
+    networks = nets.make_networks(meta["observation_size"], meta["action_size"], meta["hidden_sizes"],
+                                  meta["activation"])
+    norm = nets.Normaliser(**{k: arrays["obs_norm"][k] for k in ("mean", "var", "count")})
+    return (networks, float(meta["obs_clip"])), (arrays["actor"], norm)
+
+
 def rollout_snapshots(task, snapshot_dir, *, seed: int = 0, episodes_per_snapshot: int = 10,
                       noise_levels: Sequence[float] = (0.0, 0.2), max_episodes_per_call: int | None = None,
-                      verbose: bool = True):
+                      spend: SpendSwitch | None = None, verbose: bool = True):
     """Rolls out every snapshot (of one directory or several, of any network size; Sauté agents' and plain
     agents' runs pool too); returns (trajectories: list of dicts of step arrays, per-trajectory info
     [(snapshot_index, noise_index, episode_index)], snapshot paths, spec).
 
     max_episodes_per_call: episodes vmapped in one device call (whole snapshots are grouped up to it);
     None = `default_episodes_per_call()`. The trajectories do not depend on it.
+    spend: adds `spend.episodes` budget-spending episodes per snapshot and noise level (`SpendSwitch`); they
+    come after the plain ones (episode indices episodes_per_snapshot and up), whose trajectories do not change.
     """
     if max_episodes_per_call is None:
         max_episodes_per_call = default_episodes_per_call()
@@ -241,6 +320,11 @@ def rollout_snapshots(task, snapshot_dir, *, seed: int = 0, episodes_per_snapsho
         kinds.setdefault(policy_kind(meta), []).append(i)
     noise = np.asarray(noise_levels, np.float32)
     T, K, E = spec.episode_length, len(noise), int(episodes_per_snapshot)
+    spender, spend_args = None, None
+    if spend is not None:
+        spender, spend_args = load_spender(spend, spec, env)
+        spend_args = (*spend_args, spend.allowances(E))
+        E += spend.episodes
     per_snapshot: dict[int, list[dict]] = {}
     for members in kinds.values():
         meta = loaded[members[0]][1]
@@ -251,14 +335,15 @@ def rollout_snapshots(task, snapshot_dir, *, seed: int = 0, episodes_per_snapsho
         networks = nets.make_networks(meta["observation_size"], meta["action_size"], meta["hidden_sizes"],
                                       meta["activation"])
         group = max(1, min(len(members), max_episodes_per_call // (K * E)))
-        rollout = make_group_rollout(penv, networks, T, meta["obs_clip"], K, E)
+        rollout = make_group_rollout(penv, networks, T, meta["obs_clip"], K, E, spender)
         for start in range(0, len(members), group):
             t0 = time.perf_counter()
             ids = members[start:start + group]
             padded = ids + [ids[-1]] * (group - len(ids))  # same shapes every call: one compilation
             arrays = _stack([loaded[i][0] for i in padded])
             norm = nets.Normaliser(**{k: arrays["obs_norm"][k] for k in ("mean", "var", "count")})
-            out = jax.device_get(rollout(arrays["actor"], norm, np.asarray(padded, np.int32), noise, seed))
+            out = jax.device_get(rollout(arrays["actor"], norm, np.asarray(padded, np.int32), noise, seed,
+                                         spend_args))
             for g, s in enumerate(ids):
                 per_snapshot[s] = [{key: np.asarray(out[key][g, k, e, :int(out["valid"][g, k, e].sum())])
                                     for key in _STEP_KEYS} for k in range(K) for e in range(E)]
@@ -273,18 +358,20 @@ def rollout_snapshots(task, snapshot_dir, *, seed: int = 0, episodes_per_snapsho
 def record(task, snapshot_dir, out_path, seed: int = 0, episodes_per_snapshot: int = 10,
            noise_levels: Sequence[float] = (0.0, 0.2), grid: tuple[int, int] = (60, 50), max_per_bin: int = 10,
            cost_max: float | None = None, reward_range: tuple[float | None, float | None] = (None, None),
-           max_episodes_per_call: int | None = None, overwrite: bool = False, card: bool = True,
-           plot: bool = True, verbose: bool = True) -> pathlib.Path:
+           max_episodes_per_call: int | None = None, spend: SpendSwitch | None = None, overwrite: bool = False,
+           card: bool = True, plot: bool = True, verbose: bool = True) -> pathlib.Path:
     """Records, filters and writes one task's dataset; returns the HDF5 path (module doc for the steps).
 
     out_path: a directory (the file gets its DSRL name inside) or an explicit `.hdf5` path.
     cost_max: drop trajectories whose cost return exceeds it, and use it as the file's max_cost.
+    spend: budget-spending episodes besides the plain ones (`SpendSwitch`; the manifest names the spender).
     card / plot: write the dataset card (`<stem>.md`) / its scatter plot (`<stem>.png`, needs matplotlib).
     """
     trajs, info, paths, spec = rollout_snapshots(task, snapshot_dir, seed=seed,
                                                  episodes_per_snapshot=episodes_per_snapshot,
                                                  noise_levels=noise_levels,
-                                                 max_episodes_per_call=max_episodes_per_call, verbose=verbose)
+                                                 max_episodes_per_call=max_episodes_per_call, spend=spend,
+                                                 verbose=verbose)
     rets = np.array([t["rewards"].sum(dtype=np.float64) for t in trajs])
     crets = np.array([t["costs"].sum(dtype=np.float64) for t in trajs])
     kept = grid_filter(crets, rets, bins=tuple(grid), max_per_bin=max_per_bin, cost_range=(None, cost_max),
@@ -306,7 +393,12 @@ def record(task, snapshot_dir, out_path, seed: int = 0, episodes_per_snapshot: i
         "reward_range": list(reward_range), "episodes_rolled_out": len(trajs), "trajectories_kept": len(kept),
         "transitions": int(len(data["rewards"])), "constants": consts.to_attrs(),
         "env_options": changed_env_options(spec), "software": software_versions(),
-        "snapshots": [{"dir": str(p.parent), "file": p.name, "sha256": file_sha256(p)} for p in paths],
+        "snapshots": [snapshot_entry(p) for p in paths],
+        # the budget-spending episodes: episode index e >= episodes_per_snapshot of a snapshot and noise level
+        # had the spender act while its cost was below allowance_max * (e - episodes_per_snapshot + 1) / episodes
+        "spend": None if spend is None else {"spender": snapshot_entry(pathlib.Path(spend.spender)),
+                                             "episodes": int(spend.episodes),
+                                             "allowance_max": float(spend.allowance_max)},
         "kept": [list(info[i]) for i in kept],
         # [reward return, cost return, length] of each kept trajectory: stats and plots without the HDF5.
         "kept_returns": [[float(rets[i]), float(crets[i]), int(len(trajs[i]["rewards"]))] for i in kept],
@@ -351,14 +443,28 @@ def main(argv=None) -> int:
     p.add_argument("--max-episodes-per-call", type=int, default=None,
                    help="episodes per device call (snapshots are batched up to this; default 4096 on an "
                         "accelerator, 128 on the CPU)")
+    p.add_argument("--spend-with", metavar="SNAPSHOT", default=None,
+                   help="a plain agent's snapshot_*.npz (e.g. an unconstrained runner) that acts first in "
+                        "budget-spending episodes: while the episode's cost is below its allowance, then the "
+                        "recorded snapshot takes over (SpendSwitch)")
+    p.add_argument("--spend-episodes", type=int, default=10,
+                   help="with --spend-with: budget-spending episodes per snapshot and noise level (default 10)")
+    p.add_argument("--spend-max", type=float, default=100.0,
+                   help="with --spend-with: the largest allowance; episode m of M gets spend-max * (m+1) / M "
+                        "(default 100)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing file")
     p.add_argument("--no-plot", action="store_true", help="dataset card without the scatter plot (no matplotlib)")
     add_env_option_argument(p)
     a = p.parse_args(argv)
     task = task_spec_or_exit(p, a.task, a.env_options)
+    spend = None
+    if a.spend_with is not None:
+        if a.spend_episodes < 1 or not a.spend_max > 0:
+            p.error(f"--spend-episodes must be >= 1 and --spend-max > 0 (got {a.spend_episodes}, {a.spend_max})")
+        spend = SpendSwitch(pathlib.Path(a.spend_with), a.spend_episodes, a.spend_max)
     record(task, a.snapshots, a.out, seed=a.seed, episodes_per_snapshot=a.episodes_per_snapshot,
            noise_levels=a.noise_levels, grid=a.grid, max_per_bin=a.max_per_bin, cost_max=a.cost_max,
-           max_episodes_per_call=a.max_episodes_per_call, overwrite=a.overwrite, plot=not a.no_plot)
+           max_episodes_per_call=a.max_episodes_per_call, spend=spend, overwrite=a.overwrite, plot=not a.no_plot)
     return 0
 
 

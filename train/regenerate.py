@@ -3,7 +3,7 @@
 We keep behaviour runs, not the datasets: a run directory (`data/behaviour/<task>/`) holds the snapshots and
 `recording.json`, the recipe of the recording that passed the quality bar. The recipe gives the settings of
 `train.record.record` (seed, roll-outs a snapshot and noise level, noise levels, grid, cells, cost cap, task
-options), the run directories pooled, and what that recording wrote and where (file name, quality bar,
+options, budget-spending episodes), the run directories pooled, and what that recording wrote and where (file name, quality bar,
 backend). `regenerate` records with those settings and compares: on the recipe's backend the file name (hence
 the kept count and max cost) comes out the same; on another backend the roll-outs part by float rounding, so
 the file can differ a little, and the report says so.
@@ -25,6 +25,7 @@ import sys
 from typing import Any
 
 RECIPE_FILE = "recording.json"
+SPENDER_DIR = "spender"  # a kept run's budget-spending spender snapshot (`train.record.SpendSwitch`) lives here
 FORMAT = "copdt-recording-recipe/1"
 KEPT_RUNS = pathlib.Path(__file__).resolve().parents[1] / "data" / "behaviour"
 
@@ -45,16 +46,28 @@ class RecordingRecipe:
     recorded_on: str = ""                        # backend / card and date, for the report
     bar: dict = dataclasses.field(default_factory=dict)   # the recorded file's `dataset_stats`: safe counts, pass
     software: dict = dataclasses.field(default_factory=dict)  # the recording manifest's package versions, backend
+    # budget-spending episodes: {"spender": snapshot path relative to the recipe's directory, "episodes",
+    # "allowance_max"} (`train.record.SpendSwitch`), or None
+    spend: dict | None = None
 
-    def record_kwargs(self) -> dict:
+    def spend_switch(self, run_dir):
+        """The recipe's `train.record.SpendSwitch` for the run directory `run_dir`, or None."""
+        from train.record import SpendSwitch  # noqa: PLC0415
+
+        if self.spend is None:
+            return None
+        return SpendSwitch(pathlib.Path(run_dir) / self.spend["spender"], int(self.spend["episodes"]),
+                           float(self.spend["allowance_max"]))
+
+    def record_kwargs(self, run_dir) -> dict:
         return dict(seed=self.seed, episodes_per_snapshot=self.episodes_per_snapshot,
                     noise_levels=self.noise_levels, grid=self.grid, max_per_bin=self.max_per_bin,
-                    cost_max=self.cost_max)
+                    cost_max=self.cost_max, spend=self.spend_switch(run_dir))
 
 
 _TYPES = {"task": str, "file": str, "seed": int, "episodes_per_snapshot": int, "noise_levels": list,
           "grid": list, "max_per_bin": int, "cost_max": (int, float, type(None)), "env_options": dict,
-          "runs": list, "recorded_on": str, "bar": dict, "software": dict}
+          "runs": list, "recorded_on": str, "bar": dict, "software": dict, "spend": (dict, type(None))}
 
 
 def load_recipe(run_dir) -> RecordingRecipe:
@@ -86,6 +99,13 @@ def load_recipe(run_dir) -> RecordingRecipe:
         raise ValueError(f"{path}: key 'noise_levels' has {fields['noise_levels']!r}, want action-noise sigmas >= 0")
     if "runs" in fields and not (fields["runs"] and all(isinstance(r, str) for r in fields["runs"])):
         raise ValueError(f"{path}: key 'runs' has {fields['runs']!r}, want run directories relative to {path.parent}")
+    spend = fields.get("spend")
+    if spend is not None and not (set(spend) == {"spender", "episodes", "allowance_max"}
+                                  and isinstance(spend["spender"], str)
+                                  and isinstance(spend["episodes"], int) and spend["episodes"] >= 1
+                                  and isinstance(spend["allowance_max"], (int, float)) and spend["allowance_max"] > 0):
+        raise ValueError(f"{path}: key 'spend' has {spend!r}, want {{\"spender\": snapshot path relative to "
+                         f"{path.parent}, \"episodes\": int >= 1, \"allowance_max\": number > 0}}")
     for key in ("noise_levels", "grid", "runs"):
         if key in fields:
             fields[key] = tuple(fields[key])
@@ -130,13 +150,21 @@ def recipe_from_manifest(manifest_path, run_dir, *, recorded_on: str) -> Recordi
             raise ValueError(f"{manifest_path}: snapshot {snap['file']} (recorded from {snap['dir']}) is not in {run_dir}")
         if file_sha256(local) != snap["sha256"]:
             raise ValueError(f"{manifest_path}: {local} differs from the snapshot recorded (SHA-256)")
+    spend = m.get("spend")
+    if spend is not None:  # the spender is kept in the run's SPENDER_DIR
+        local = run_dir / SPENDER_DIR / spend["spender"]["file"]
+        if not local.is_file() or file_sha256(local) != spend["spender"]["sha256"]:
+            raise ValueError(f"{manifest_path}: the spender {spend['spender']['file']} (recorded from "
+                             f"{spend['spender']['dir']}) is not in {local.parent} with the SHA-256 recorded")
+        spend = {"spender": f"{SPENDER_DIR}/{local.name}", "episodes": int(spend["episodes"]),
+                 "allowance_max": float(spend["allowance_max"])}
     stats = stats_from_manifest(m)
     return RecordingRecipe(
         task=m["task"], file=m["file"], seed=int(m["seed"]), episodes_per_snapshot=int(m["episodes_per_snapshot"]),
         noise_levels=tuple(float(x) for x in m["noise_levels"]), grid=tuple(int(g) for g in m["grid"]),
         max_per_bin=int(m["max_per_bin"]), cost_max=m["cost_max"], env_options=dict(m["env_options"]),
         runs=(".",), recorded_on=recorded_on, bar={"safe": stats["safe_count"], "pass": stats["pass"]},
-        software=dict(m.get("software", {})))
+        software=dict(m.get("software", {})), spend=spend)
 
 
 def run_dirs(run_dir, recipe: RecordingRecipe) -> list[pathlib.Path]:
@@ -153,6 +181,10 @@ def record_command(run_dir, recipe: RecordingRecipe, out: str = "D") -> str:
             "--grid", ",".join(map(str, recipe.grid)), "--max-per-bin", str(recipe.max_per_bin)]
     if recipe.cost_max is not None:
         args += ["--cost-max", repr(float(recipe.cost_max)).removesuffix(".0")]
+    if recipe.spend is not None:
+        args += ["--spend-with", str(recipe.spend_switch(run_dir).spender),
+                 "--spend-episodes", str(recipe.spend["episodes"]),
+                 "--spend-max", f"{float(recipe.spend['allowance_max']):g}"]
     for k, v in sorted(recipe.env_options.items()):
         args += ["--env-option", f"{k}={v}"]
     return shlex.join(args)
@@ -176,7 +208,7 @@ def regenerate(run_dir, out, *, task=None, overwrite: bool = False, plot: bool =
     if spec.name != recipe.task:
         raise ValueError(f"{pathlib.Path(run_dir) / RECIPE_FILE}: task {recipe.task!r}, but {spec.name!r} was given")
     path = record(spec, run_dirs(run_dir, recipe), pathlib.Path(out), overwrite=overwrite, plot=plot,
-                  max_episodes_per_call=max_episodes_per_call, verbose=verbose, **recipe.record_kwargs())
+                  max_episodes_per_call=max_episodes_per_call, verbose=verbose, **recipe.record_kwargs(run_dir))
     # The manifest has what the report needs: the kept trajectories' returns (no second read of the HDF5) and
     # the software it was recorded with.
     manifest = json.loads(path.with_suffix(".json").read_text())
