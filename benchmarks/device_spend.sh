@@ -1,0 +1,55 @@
+#!/usr/bin/env bash
+# Unconstrained runners, then budget-spending recordings of kept runs with them, in one call on the GPU box
+# (device tool; docs/datasets.md "Behaviour agents", budget-spending episodes).
+#   OUT=$OUT TRAIN_LIMIT=330 DEADLINE=570 RUNNER_ARGS="--ppo num_envs=2048 --ppo num_updates=150" \
+#     SPEND_ARGS="--spend-episodes 20 --spend-max 150" bash benchmarks/device_spend.sh \
+#     HalfCheetahVelocityV1:10:10:data/behaviour-partial/HalfCheetahVelocityV1/cpu-20261218-saute[:INIT] ...
+# Each item is TASK:EPISODES_PER_SNAPSHOT:MAX_PER_BIN:RUN_DIR[,RUN_DIR...][:INIT]. Its task gets a runner: a
+# PPO agent with the cost limit at 1000 (never binding), RUNNER_ARGS on top of the gpu preset, written to
+# $RUNNERS/TASK/seed0 (default runs/runners) and warm-started from INIT (a runner snapshot of an earlier call,
+# kept in the tree) when given. The runners train in parallel and stop themselves about 60 s before
+# TRAIN_LIMIT. Then device_rerecord.sh records every item's runs with its runner's last snapshot as the spender
+# (SPEND_ARGS), until DEADLINE seconds after the start. Back in $OUT: runners.tar.gz (snapshots, metrics and
+# config of each runner; no checkpoint), runner logs, and device_rerecord.sh's rerecord.tar.gz and summary.
+set -u
+# shellcheck source=benchmarks/deadline.sh
+source "$(dirname "$0")/deadline.sh"
+OUT=${OUT:-.}
+TRAIN_LIMIT=${TRAIN_LIMIT:-330}
+DEADLINE=${DEADLINE:-570}
+RUNNERS=${RUNNERS:-runs/runners}
+export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
+start=$(date +%s)
+(( $# )) || { echo "device_spend.sh: no items (TASK:EPISODES_PER_SNAPSHOT:MAX_PER_BIN:RUN_DIR[,RUN_DIR...][:INIT])"; exit 2; }
+for item in "$@"; do  # every item checked before anything trains
+  IFS=: read -r task episodes max_per_bin dirs init <<< "$item"
+  if [[ -z $task || ! $episodes =~ ^[0-9]+$ || ! $max_per_bin =~ ^[0-9]+$ || -z $dirs ]]; then
+    echo "device_spend.sh: item '$item' is not TASK:EPISODES_PER_SNAPSHOT:MAX_PER_BIN:RUN_DIR[,RUN_DIR...][:INIT]"; exit 2
+  fi
+  [[ -z $init || -f $init ]] || { echo "device_spend.sh: item '$item': INIT $init is not a file"; exit 2; }
+done
+mkdir -p logs
+pids=()
+for item in "$@"; do
+  IFS=: read -r task _ _ _ init <<< "$item"
+  warm=()
+  [[ -n $init ]] && warm=(--ppo "init_from=$init" --ppo critic_warmup_updates=5)
+  # shellcheck disable=SC2086  # RUNNER_ARGS is a word list
+  ( timeout "$TRAIN_LIMIT" python benchmarks/record_all.py --tasks "$task" --runs "$RUNNERS" --skip-record \
+      --time-limit "$(( TRAIN_LIMIT > 120 ? TRAIN_LIMIT - 60 : TRAIN_LIMIT / 2 ))" \
+      --ppo cost_limit_start=1000 --ppo cost_limit_end=1000 ${RUNNER_ARGS:-} "${warm[@]}"
+    echo "[$task] runner exit status $? after $(( $(date +%s) - start )) s" ) > "logs/runner-$task.log" 2>&1 &
+  pids+=($!)
+done
+wait_for_jobs "$start" "$TRAIN_LIMIT" "${pids[@]}"
+tar czf "$OUT/runners.tar.gz" --exclude=checkpoint "$RUNNERS" logs 2>/dev/null
+items=()
+for item in "$@"; do
+  IFS=: read -r task episodes max_per_bin dirs _ <<< "$item"
+  last=$(ls "$RUNNERS/$task/seed0"/snapshot_*.npz 2>/dev/null | tail -n 1)
+  if [[ -z $last ]]; then echo "[$task] the runner wrote no snapshot: not recorded"; continue; fi
+  echo "[$task] spender $last: $(tail -n 1 "$RUNNERS/$task/seed0/metrics.jsonl" | cut -c1-200)"
+  items+=("$task:$episodes:$max_per_bin:$dirs:$last")
+done
+(( ${#items[@]} )) || exit 1
+OUT=$OUT DEADLINE=$(( DEADLINE - ($(date +%s) - start) )) bash "$(dirname "$0")/device_rerecord.sh" "${items[@]}"
