@@ -17,16 +17,17 @@ T = 12
 SPEC = toy_spec(episode_length=T, name="ToySpend")  # cost 1 when a0 > 0.5, no termination
 
 
-def write_constant_agent(directory, a0: float, update: int = 0, config=None, task=SPEC.name):
+def write_constant_agent(directory, a0: float, update: int = 0, config=None, task=SPEC.name, sizes=(2, 2)):
     """A snapshot whose deterministic action is (tanh(a0), 0) whatever the observation: zero kernels, the
     output bias set."""
-    networks = nets.make_networks(2, 2, (4,), "tanh")
+    obs_size, act_size = sizes
+    networks = nets.make_networks(obs_size, act_size, (4,), "tanh")
     actor = networks.init(jax.random.PRNGKey(update))["actor"]
     actor["mean"] = jax.tree.map(np.zeros_like, actor["mean"])
     last = sorted(actor["mean"]["params"])[-1]
-    actor["mean"]["params"][last]["bias"] = np.array([a0, 0.0], np.float32)
-    norm = nets.normaliser_init(2)
-    meta = {"task": task, "update": update, "observation_size": 2, "action_size": 2, "hidden_sizes": [4],
+    actor["mean"]["params"][last]["bias"] = np.array([a0] + [0.0] * (act_size - 1), np.float32)
+    norm = nets.normaliser_init(obs_size)
+    meta = {"task": task, "update": update, "observation_size": obs_size, "action_size": act_size, "hidden_sizes": [4],
             "activation": "tanh", "obs_clip": 10.0, "episode_length": T}
     if config is not None:
         meta["config"] = config
@@ -83,7 +84,7 @@ def test_spenders_that_cannot_act_are_refused(tmp_path):
     kw = dict(episodes_per_snapshot=1, noise_levels=(0.0,), verbose=False)
     with pytest.raises(ValueError, match="Sauté agent"):
         rollout_snapshots(SPEC, tmp_path / "safe", spend=SpendSwitch(_spender_file(tmp_path / "saute"), 2, 5.0), **kw)
-    with pytest.raises(ValueError, match="its task is 'ToyOther'; the task 'ToySpend' needs 'ToySpend'"):
+    with pytest.raises(ValueError, match="its task is 'ToyOther', not 'ToySpend' nor another version of it"):
         rollout_snapshots(SPEC, tmp_path / "safe", spend=SpendSwitch(_spender_file(tmp_path / "other"), 2, 5.0), **kw)
     with pytest.raises(FileNotFoundError, match="nowhere.npz"):
         rollout_snapshots(SPEC, tmp_path / "safe", spend=SpendSwitch(tmp_path / "nowhere.npz", 2, 5.0), **kw)
@@ -122,3 +123,21 @@ def test_a_spending_recordings_recipe_regenerates_it(tmp_path):
     (kept / rg.RECIPE_FILE).write_text(json.dumps(bad))
     with pytest.raises(ValueError, match="key 'spend'"):
         rg.load_recipe(kept)
+
+
+def test_a_runner_of_another_version_of_the_task_can_spend(tmp_path):
+    # V0 and V1 of a velocity task share the robot and the observation and differ in the cost only.
+    import types
+
+    import envs
+    from train.record import load_spender
+
+    write_constant_agent(tmp_path / "v1", 3.0, task="HalfCheetahVelocityV1", sizes=(17, 6))
+    write_constant_agent(tmp_path / "hopper", 3.0, task="HopperVelocityV1", sizes=(17, 6))
+    sizes = types.SimpleNamespace(observation_size=17, action_size=6)  # the checks need no MJX env
+    (networks, clip), (actor, norm) = load_spender(SpendSwitch(_spender_file(tmp_path / "v1"), 2, 5.0),
+                                                   envs.spec("HalfCheetahVelocityV0"), sizes)
+    assert clip == 10.0 and norm.mean.shape == (17,)
+    with pytest.raises(ValueError, match="'HopperVelocityV1', not 'HalfCheetahVelocityV0'"):
+        load_spender(SpendSwitch(_spender_file(tmp_path / "hopper"), 2, 5.0), envs.spec("HalfCheetahVelocityV0"),
+                     sizes)

@@ -263,10 +263,21 @@ def policy_kind(meta: dict) -> tuple:
             saute_budgets(meta.get("config", {})))
 
 
+def _env_group(task_name: str) -> str | None:
+    """The env group of a registered task name, None for another name."""
+    import envs  # noqa: PLC0415
+
+    try:
+        return envs.spec(task_name).env_group
+    except (KeyError, ValueError):
+        return None
+
+
 def load_spender(spend: SpendSwitch, spec, env):
     """((networks, obs_clip), (actor params, normaliser)) of a `SpendSwitch`'s spender, checked against the task:
-    a plain agent (a Sauté agent's policy needs its budget feature) of this task, with its observation and
-    action sizes. Errors name the snapshot file."""
+    a plain agent (a Sauté agent's policy needs its budget feature) of this task or of another version of it
+    (the same `env_group`, e.g. a HalfCheetahVelocityV1 runner for HalfCheetahVelocityV0: the same robot and
+    observation, another cost), with its observation and action sizes. Errors name the snapshot file."""
     path = pathlib.Path(spend.spender)
     if path.suffix != ".npz" or not path.is_file():
         raise FileNotFoundError(f"spender {path}: not a snapshot file (want a snapshot_*.npz of a behaviour run)")
@@ -274,7 +285,10 @@ def load_spender(spend: SpendSwitch, spec, env):
         raise ValueError(f"spender {path}: want at least one spending episode and an allowance > 0, got "
                          f"{spend.episodes} episodes and allowance {spend.allowance_max}")
     arrays, meta = load_snapshot(path)
-    want = {"task": spec.name, "observation_size": int(env.observation_size), "action_size": int(env.action_size)}
+    if meta["task"] != spec.name and _env_group(meta["task"]) != spec.env_group:
+        raise ValueError(f"spender {path}: its task is {meta['task']!r}, not {spec.name!r} nor another version of "
+                         f"it (env group {spec.env_group!r})")
+    want = {"observation_size": int(env.observation_size), "action_size": int(env.action_size)}
     for key, value in want.items():
         if meta[key] != value:
             raise ValueError(f"spender {path}: its {key} is {meta[key]!r}; the task {spec.name!r} needs {value!r}")
