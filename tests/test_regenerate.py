@@ -161,7 +161,10 @@ def test_every_kept_run_has_a_recipe_consistent_with_its_snapshots(capsys):
         env_id, _, kept = dsrl_io.parse_dsrl_filename(recipe.file)
         assert env_id == scripted.dsrl_env_id(spec), recipe.file
         # The file's trajectories are a subset of the episodes rolled out, and hold the recorded safe counts.
-        rolled_out = len(list_snapshots(run)) * len(recipe.noise_levels) * recipe.episodes_per_snapshot
+        spending = 0 if recipe.spend is None else recipe.spend["episodes"]  # budget-spending episodes
+        if recipe.spend is not None:
+            assert recipe.spend_switch(run).spender.is_file(), recipe.spend
+        rolled_out = len(list_snapshots(run)) * len(recipe.noise_levels) * (recipe.episodes_per_snapshot + spending)
         assert max(recipe.bar["safe"].values()) <= kept <= rolled_out, (recipe.file, rolled_out)
     assert rg.main(["--all", "--print-command"]) == 0
     lines = capsys.readouterr().out.splitlines()

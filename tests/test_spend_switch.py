@@ -1,6 +1,6 @@
 """Budget-spending episodes of a recording (`train.record.SpendSwitch`): the spender acts while the episode's
-cost is below its allowance, then the snapshot; hand-computed cost returns on the toy task, the plain episodes
-unchanged, the manifest, and the refusals."""
+cost is below its allowance, then the snapshot (or, at "end", takes the last steps); hand-computed cost
+returns on the toy task, the plain episodes unchanged, the manifest, the recipe, and the refusals."""
 
 import json
 
@@ -44,7 +44,9 @@ def test_spending_episodes_cost_their_allowance_and_plain_ones_do_not_change(tmp
     write_constant_agent(root / "safe", -3.0)    # a0 = tanh(-3): never costs
     write_constant_agent(root / "runner", 3.0)   # a0 = tanh(3) > 0.5: costs 1 every step
     spend = SpendSwitch(_spender_file(root / "runner"), episodes=4, allowance_max=6.0)
-    np.testing.assert_allclose(spend.allowances(2), [0, 0, 1.5, 3.0, 4.5, 6.0])
+    first, cap = spend.schedule(2, T)
+    np.testing.assert_array_equal(first, [0] * 6)
+    np.testing.assert_allclose(cap, [0, 0, 1.5, 3.0, 4.5, 6.0])
     kw = dict(episodes_per_snapshot=2, noise_levels=(0.0,), verbose=False)
     plain, info_plain, _, _ = rollout_snapshots(SPEC, root / "safe", **kw)
     mixed, info, _, _ = rollout_snapshots(SPEC, root / "safe", spend=spend, **kw)
@@ -60,6 +62,24 @@ def test_spending_episodes_cost_their_allowance_and_plain_ones_do_not_change(tmp
         np.testing.assert_allclose(t["actions"][n:, 0], np.tanh(-3.0), rtol=1e-6)
 
 
+def test_a_final_sprint_takes_the_last_steps(tmp_path):
+    # --spend-at end: the safe agent acts, the spender takes the last ceil(b) steps (no hand-over back).
+    write_constant_agent(tmp_path / "safe", -3.0)
+    write_constant_agent(tmp_path / "runner", 3.0)
+    spend = SpendSwitch(_spender_file(tmp_path / "runner"), episodes=3, allowance_max=7.5, at="end")
+    first, cap = spend.schedule(1, T)
+    np.testing.assert_array_equal(first, [0, T - 3, T - 5, T - 8])  # ceil(2.5), ceil(5), ceil(7.5)
+    assert cap[0] == 0 and np.isinf(cap[1:]).all()
+    trajs, _, _, _ = rollout_snapshots(SPEC, tmp_path / "safe", spend=spend, episodes_per_snapshot=1,
+                                       noise_levels=(0.0,), verbose=False)
+    assert [float(t["costs"].sum()) for t in trajs] == [0, 3, 5, 8]
+    for t, n in zip(trajs[1:], (3, 5, 8)):
+        np.testing.assert_allclose(t["actions"][:T - n, 0], np.tanh(-3.0), rtol=1e-6)
+        np.testing.assert_allclose(t["actions"][T - n:, 0], np.tanh(3.0), rtol=1e-6)
+    with pytest.raises(ValueError, match="'start' or 'end'"):
+        SpendSwitch(spend.spender, 3, 7.5, at="middle")
+
+
 def test_record_cli_writes_the_spender_into_the_manifest(tmp_path, monkeypatch):
     write_constant_agent(tmp_path / "safe", -3.0)
     write_constant_agent(tmp_path / "runner", 3.0)
@@ -68,10 +88,10 @@ def test_record_cli_writes_the_spender_into_the_manifest(tmp_path, monkeypatch):
     monkeypatch.setattr(rec, "task_spec_or_exit", lambda parser, task, options: SPEC)
     argv = ["--task", SPEC.name, "--snapshots", str(tmp_path / "safe"), "--out", str(tmp_path / "data"),
             "--episodes-per-snapshot", "2", "--noise-levels", "0", "--grid", "4,4", "--no-plot",
-            "--spend-with", str(runner), "--spend-episodes", "3", "--spend-max", "9"]
+            "--spend-with", str(runner), "--spend-episodes", "3", "--spend-max", "9", "--spend-at", "start"]
     assert main(argv) == 0
     manifest = json.loads(next((tmp_path / "data").glob("*.json")).read_text())
-    assert manifest["spend"]["episodes"] == 3 and manifest["spend"]["allowance_max"] == 9.0
+    assert (manifest["spend"]["episodes"], manifest["spend"]["allowance_max"], manifest["spend"]["at"]) == (3, 9.0, "start")
     assert manifest["spend"]["spender"]["file"] == runner.name and len(manifest["spend"]["spender"]["sha256"]) == 64
     assert manifest["episodes_rolled_out"] == 5
     assert sorted(r[1] for r in manifest["kept_returns"]) == [0, 0, 3, 6, 9]
@@ -98,7 +118,7 @@ def test_a_spending_recordings_recipe_regenerates_it(tmp_path):
 
     write_constant_agent(tmp_path / "safe", -3.0)
     write_constant_agent(tmp_path / "runner", 3.0)
-    spend = SpendSwitch(_spender_file(tmp_path / "runner"), episodes=3, allowance_max=6.0)
+    spend = SpendSwitch(_spender_file(tmp_path / "runner"), episodes=3, allowance_max=6.0, at="end")
     direct = record(SPEC, tmp_path / "safe", tmp_path / "direct", episodes_per_snapshot=2, noise_levels=(0.0, 0.3),
                     grid=(4, 4), spend=spend, card=False, verbose=False)
     kept = tmp_path / "kept"  # the kept-run layout: the snapshots, and the spender in kept/spender/
@@ -112,14 +132,15 @@ def test_a_spending_recordings_recipe_regenerates_it(tmp_path):
         (kept / rg.SPENDER_DIR / f.name).write_bytes(f.read_bytes())
     assert rg.main([str(kept), "--recipe-from", str(manifest)]) == 0
     recipe = rg.load_recipe(kept)
-    assert recipe.spend == {"spender": "spender/snapshot_0000000.npz", "episodes": 3, "allowance_max": 6.0}
-    assert f" --spend-with {kept}/spender/snapshot_0000000.npz --spend-episodes 3 --spend-max 6" in \
+    assert recipe.spend == {"spender": "spender/snapshot_0000000.npz", "episodes": 3, "allowance_max": 6.0,
+                            "at": "end"}
+    assert f" --spend-with {kept}/spender/snapshot_0000000.npz --spend-episodes 3 --spend-max 6 --spend-at end" in \
         rg.record_command(kept, recipe)
     path, report = rg.regenerate(kept, tmp_path / "again", task=SPEC, plot=False, verbose=False)
     assert report["same_file"] and report["safe"] == recipe.bar["safe"]
     assert json.loads(path.with_suffix(".json").read_text())["spend"]["spender"]["sha256"] == \
         json.loads(manifest.read_text())["spend"]["spender"]["sha256"]
-    bad = {**rg.recipe_dict(recipe), "spend": {"spender": "spender/x.npz", "episodes": 0, "allowance_max": 6}}
+    bad = {**rg.recipe_dict(recipe), "spend": {"spender": "spender/x.npz", "episodes": 2, "allowance_max": 6, "at": "middle"}}
     (kept / rg.RECIPE_FILE).write_text(json.dumps(bad))
     with pytest.raises(ValueError, match="key 'spend'"):
         rg.load_recipe(kept)

@@ -93,18 +93,35 @@ class SpendSwitch:
 
     Besides its `episodes_per_snapshot` plain episodes, every snapshot and noise level gets `episodes` more in
     which the `spender` (a plain behaviour snapshot, e.g. an unconstrained runner, acting on the task's
-    observation with the same action noise) acts while the episode's cost so far is below an allowance b, and
-    the snapshot from then on: the cost of such an episode is about b (plus what the snapshot spends), spent at
-    the spender's reward rate. Episode m of the `episodes` gets b = allowance_max * (m + 1) / episodes."""
+    observation with the same action noise) takes a share b of the episode, the snapshot the rest. Episode m
+    of the `episodes` gets b = allowance_max * (m + 1) / episodes, and `at` says which share:
+    - "start": the spender acts while the episode's cost so far is below b, then the snapshot. Such an episode
+      costs about b plus what the snapshot spends after the hand-over, at the spender's reward rate.
+    - "end": the snapshot acts, and the spender takes the last ceil(b) steps of the time limit (a final
+      sprint; on the velocity tasks, whose cost is one a step above the threshold, it costs at most ceil(b)).
+      No hand-over back: a runner handing a fast body to a slow policy can fall or flip (HalfCheetah V1,
+      2026-12-22: allowances above 70 at "start" ended at reward 650-1,030)."""
     spender: pathlib.Path        # the spender's snapshot file (.npz)
     episodes: int
     allowance_max: float
+    at: str = "start"
 
-    def allowances(self, episodes_per_snapshot: int) -> np.ndarray:
-        """Allowance of every episode index of a snapshot and noise level: 0 (never the spender) for the plain
-        episodes, then the switch episodes' ladder."""
+    def __post_init__(self):
+        if self.at not in ("start", "end"):
+            raise ValueError(f"spend at: want 'start' or 'end', got {self.at!r}")
+
+    def schedule(self, episodes_per_snapshot: int, episode_length: int) -> tuple[np.ndarray, np.ndarray]:
+        """(first step, cost cap) of every episode index of a snapshot and noise level: the spender acts at
+        step t while t >= first step and the cost so far is below the cap. Plain episodes (cap 0) never call
+        on it; then the spending episodes' ladder."""
         ladder = self.allowance_max * np.arange(1, self.episodes + 1) / self.episodes
-        return np.concatenate([np.zeros(episodes_per_snapshot), ladder]).astype(np.float32)
+        plain = np.zeros(episodes_per_snapshot)
+        if self.at == "start":
+            first, cap = np.zeros(self.episodes), ladder
+        else:
+            first, cap = np.maximum(episode_length - np.ceil(ladder), 0), np.full(self.episodes, np.inf)
+        return (np.concatenate([plain, first]).astype(np.int32),
+                np.concatenate([plain, cap]).astype(np.float32))
 
 
 def make_episode_fn(env, networks: nets.Networks, episode_length: int, obs_clip: float = 10.0,
@@ -113,7 +130,8 @@ def make_episode_fn(env, networks: nets.Networks, episode_length: int, obs_clip:
     a behaviour snapshot (with action noise `noise`).
 
     spender: (networks, obs_clip) of a `SpendSwitch` spender; the episode is then
-    `episode(actor_params, norm, noise, key, (spender actor params, spender normaliser, allowance))`."""
+    `episode(actor_params, norm, noise, key, (spender actor params, spender normaliser, first step, cost cap))`
+    (`SpendSwitch.schedule`)."""
     policy = nets.make_inference_fn(networks, obs_clip)
     if spender is None:
         episode = make_recording_episode_fn(
@@ -123,10 +141,10 @@ def make_episode_fn(env, networks: nets.Networks, episode_length: int, obs_clip:
     task_obs = getattr(env, "task_observation", lambda obs: obs)
 
     def act(p, obs, t, key, spent):
-        actor_params, norm, noise, (sp_params, sp_norm, allowance) = p
+        actor_params, norm, noise, (sp_params, sp_norm, first_step, cap) = p
         own = policy(actor_params, norm, obs, key, noise)
-        first = spend_policy(sp_params, sp_norm, task_obs(obs), key, noise)
-        return jnp.where(spent < allowance, first, own)
+        spending = spend_policy(sp_params, sp_norm, task_obs(obs), key, noise)
+        return jnp.where((t >= first_step) & (spent < cap), spending, own)
 
     episode = make_recording_episode_fn(env, act, episode_length, sees_cost=True)
     return lambda actor_params, norm, noise, key, spend: episode((actor_params, norm, noise, spend), key)
@@ -135,7 +153,7 @@ def make_episode_fn(env, networks: nets.Networks, episode_length: int, obs_clip:
 def make_group_rollout(env, networks, episode_length, obs_clip, num_noise, episodes_per_snapshot, spender=None):
     """Jitted (stacked actor params [G], norms [G], snapshot ids [G], noise [K], seed, spend) -> arrays
     [G, K, E, T]; spend is None, or with `spender` (see `make_episode_fn`) (spender actor params, spender
-    normaliser, allowances [E])."""
+    normaliser, (first steps [E], cost caps [E]))."""
     episode = make_episode_fn(env, networks, episode_length, obs_clip, spender)
 
     def one_snapshot(actor_params, norm, snap_id, noise, seed, spend):
@@ -146,9 +164,9 @@ def make_group_rollout(env, networks, episode_length, obs_clip, num_noise, episo
                 jnp.arange(episodes_per_snapshot))
             if spend is None:
                 return jax.vmap(episode, in_axes=(None, None, None, 0))(actor_params, norm, sigma, keys)
-            sp_params, sp_norm, allowances = spend
-            return jax.vmap(lambda key, b: episode(actor_params, norm, sigma, key, (sp_params, sp_norm, b)))(
-                keys, allowances)
+            sp_params, sp_norm, (first, cap) = spend
+            return jax.vmap(lambda key, f, c: episode(actor_params, norm, sigma, key, (sp_params, sp_norm, f, c)))(
+                keys, first, cap)
 
         return jax.vmap(one_noise)(jnp.arange(num_noise), noise)
 
@@ -337,7 +355,7 @@ def rollout_snapshots(task, snapshot_dir, *, seed: int = 0, episodes_per_snapsho
     spender, spend_args = None, None
     if spend is not None:
         spender, spend_args = load_spender(spend, spec, env)
-        spend_args = (*spend_args, spend.allowances(E))
+        spend_args = (*spend_args, spend.schedule(E, T))
         E += spend.episodes
     per_snapshot: dict[int, list[dict]] = {}
     for members in kinds.values():
@@ -409,10 +427,10 @@ def record(task, snapshot_dir, out_path, seed: int = 0, episodes_per_snapshot: i
         "env_options": changed_env_options(spec), "software": software_versions(),
         "snapshots": [snapshot_entry(p) for p in paths],
         # the budget-spending episodes: episode index e >= episodes_per_snapshot of a snapshot and noise level
-        # had the spender act while its cost was below allowance_max * (e - episodes_per_snapshot + 1) / episodes
+        # gave the spender the share allowance_max * (e - episodes_per_snapshot + 1) / episodes (SpendSwitch)
         "spend": None if spend is None else {"spender": snapshot_entry(pathlib.Path(spend.spender)),
                                              "episodes": int(spend.episodes),
-                                             "allowance_max": float(spend.allowance_max)},
+                                             "allowance_max": float(spend.allowance_max), "at": spend.at},
         "kept": [list(info[i]) for i in kept],
         # [reward return, cost return, length] of each kept trajectory: stats and plots without the HDF5.
         "kept_returns": [[float(rets[i]), float(crets[i]), int(len(trajs[i]["rewards"]))] for i in kept],
@@ -460,12 +478,15 @@ def main(argv=None) -> int:
     p.add_argument("--spend-with", metavar="SNAPSHOT", default=None,
                    help="a plain agent's snapshot_*.npz (e.g. an unconstrained runner) that acts first in "
                         "budget-spending episodes: while the episode's cost is below its allowance, then the "
-                        "recorded snapshot takes over (SpendSwitch)")
+                        "recorded snapshot takes over (SpendSwitch; --spend-at end: the last steps instead)")
     p.add_argument("--spend-episodes", type=int, default=10,
                    help="with --spend-with: budget-spending episodes per snapshot and noise level (default 10)")
     p.add_argument("--spend-max", type=float, default=100.0,
                    help="with --spend-with: the largest allowance; episode m of M gets spend-max * (m+1) / M "
                         "(default 100)")
+    p.add_argument("--spend-at", choices=("start", "end"), default="start",
+                   help="with --spend-with: the spender acts first, while the cost is below the allowance "
+                        "(start), or in the last ceil(allowance) steps (end)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing file")
     p.add_argument("--no-plot", action="store_true", help="dataset card without the scatter plot (no matplotlib)")
     add_env_option_argument(p)
@@ -475,7 +496,7 @@ def main(argv=None) -> int:
     if a.spend_with is not None:
         if a.spend_episodes < 1 or not a.spend_max > 0:
             p.error(f"--spend-episodes must be >= 1 and --spend-max > 0 (got {a.spend_episodes}, {a.spend_max})")
-        spend = SpendSwitch(pathlib.Path(a.spend_with), a.spend_episodes, a.spend_max)
+        spend = SpendSwitch(pathlib.Path(a.spend_with), a.spend_episodes, a.spend_max, a.spend_at)
     record(task, a.snapshots, a.out, seed=a.seed, episodes_per_snapshot=a.episodes_per_snapshot,
            noise_levels=a.noise_levels, grid=a.grid, max_per_bin=a.max_per_bin, cost_max=a.cost_max,
            max_episodes_per_call=a.max_episodes_per_call, spend=spend, overwrite=a.overwrite, plot=not a.no_plot)

@@ -47,7 +47,7 @@ class RecordingRecipe:
     bar: dict = dataclasses.field(default_factory=dict)   # the recorded file's `dataset_stats`: safe counts, pass
     software: dict = dataclasses.field(default_factory=dict)  # the recording manifest's package versions, backend
     # budget-spending episodes: {"spender": snapshot path relative to the recipe's directory, "episodes",
-    # "allowance_max"} (`train.record.SpendSwitch`), or None
+    # "allowance_max", "at"} (`train.record.SpendSwitch`), or None
     spend: dict | None = None
 
     def spend_switch(self, run_dir):
@@ -57,7 +57,7 @@ class RecordingRecipe:
         if self.spend is None:
             return None
         return SpendSwitch(pathlib.Path(run_dir) / self.spend["spender"], int(self.spend["episodes"]),
-                           float(self.spend["allowance_max"]))
+                           float(self.spend["allowance_max"]), self.spend["at"])
 
     def record_kwargs(self, run_dir) -> dict:
         return dict(seed=self.seed, episodes_per_snapshot=self.episodes_per_snapshot,
@@ -100,12 +100,13 @@ def load_recipe(run_dir) -> RecordingRecipe:
     if "runs" in fields and not (fields["runs"] and all(isinstance(r, str) for r in fields["runs"])):
         raise ValueError(f"{path}: key 'runs' has {fields['runs']!r}, want run directories relative to {path.parent}")
     spend = fields.get("spend")
-    if spend is not None and not (set(spend) == {"spender", "episodes", "allowance_max"}
-                                  and isinstance(spend["spender"], str)
+    if spend is not None and not (set(spend) == {"spender", "episodes", "allowance_max", "at"}
+                                  and isinstance(spend["spender"], str) and spend["at"] in ("start", "end")
                                   and isinstance(spend["episodes"], int) and spend["episodes"] >= 1
                                   and isinstance(spend["allowance_max"], (int, float)) and spend["allowance_max"] > 0):
         raise ValueError(f"{path}: key 'spend' has {spend!r}, want {{\"spender\": snapshot path relative to "
-                         f"{path.parent}, \"episodes\": int >= 1, \"allowance_max\": number > 0}}")
+                         f"{path.parent}, \"episodes\": int >= 1, \"allowance_max\": number > 0, "
+                         f"\"at\": \"start\" or \"end\"}}")
     for key in ("noise_levels", "grid", "runs"):
         if key in fields:
             fields[key] = tuple(fields[key])
@@ -157,7 +158,7 @@ def recipe_from_manifest(manifest_path, run_dir, *, recorded_on: str) -> Recordi
             raise ValueError(f"{manifest_path}: the spender {spend['spender']['file']} (recorded from "
                              f"{spend['spender']['dir']}) is not in {local.parent} with the SHA-256 recorded")
         spend = {"spender": f"{SPENDER_DIR}/{local.name}", "episodes": int(spend["episodes"]),
-                 "allowance_max": float(spend["allowance_max"])}
+                 "allowance_max": float(spend["allowance_max"]), "at": spend["at"]}
     stats = stats_from_manifest(m)
     return RecordingRecipe(
         task=m["task"], file=m["file"], seed=int(m["seed"]), episodes_per_snapshot=int(m["episodes_per_snapshot"]),
@@ -184,7 +185,7 @@ def record_command(run_dir, recipe: RecordingRecipe, out: str = "D") -> str:
     if recipe.spend is not None:
         args += ["--spend-with", str(recipe.spend_switch(run_dir).spender),
                  "--spend-episodes", str(recipe.spend["episodes"]),
-                 "--spend-max", f"{float(recipe.spend['allowance_max']):g}"]
+                 "--spend-max", f"{float(recipe.spend['allowance_max']):g}", "--spend-at", recipe.spend["at"]]
     for k, v in sorted(recipe.env_options.items()):
         args += ["--env-option", f"{k}={v}"]
     return shlex.join(args)
