@@ -5,8 +5,9 @@
 # Each item is TASK:EPISODES_PER_SNAPSHOT:MAX_PER_BIN:RUN_DIR[,RUN_DIR...][:SPENDER] (several runs are pooled,
 # as `copdt record --snapshots DIR DIR` pools them; SPENDER, a plain agent's snapshot_*.npz such as an
 # unconstrained runner's last, adds budget-spending episodes, `--spend-with`, with SPEND_ARGS, e.g.
-# "--spend-episodes 20 --spend-max 150"); REC_ARGS adds options for every item (e.g. "--noise-levels 0,0.1,0.2"). The items record in parallel, each into /tmp/rerecord/TASK: not under the working tree, which
-# the device tool sends again at every call (a warm machine keeps /tmp). At DEADLINE seconds whatever still
+# "--spend-episodes 10 --spend-max 120 --spend-at end"); REC_ARGS adds options for every item (e.g.
+# "--noise-levels 0,0.1,0.2"). The items record in parallel, each into /tmp/rerecord/TASK: not under the
+# working tree, which the device tool sends again at every call (a warm machine keeps /tmp). At DEADLINE seconds whatever still
 # runs is stopped. Back in $OUT: rerecord.tar.gz with every finished recording's card and manifest (.json,
 # .md; no HDF5, which regenerates from the same command) and one log per task (its last lines hold the
 # quality bar).

@@ -2,7 +2,7 @@
 # Unconstrained runners, then budget-spending recordings of kept runs with them, in one call on the GPU box
 # (device tool; docs/datasets.md "Behaviour agents", budget-spending episodes).
 #   OUT=$OUT TRAIN_LIMIT=330 DEADLINE=570 RUNNER_ARGS="--ppo num_envs=2048 --ppo num_updates=150" \
-#     SPEND_ARGS="--spend-episodes 20 --spend-max 150" bash benchmarks/device_spend.sh \
+#     SPEND_ARGS="--spend-episodes 10 --spend-max 120 --spend-at end" bash benchmarks/device_spend.sh \
 #     HalfCheetahVelocityV1:10:10:data/behaviour-partial/HalfCheetahVelocityV1/cpu-20261218-saute[:INIT] ...
 # Each item is TASK:EPISODES_PER_SNAPSHOT:MAX_PER_BIN:RUN_DIR[,RUN_DIR...][:INIT]. Its task gets a runner: a
 # PPO agent with the cost limit at 1000 (never binding), RUNNER_ARGS on top of the gpu preset, written to

@@ -91,7 +91,8 @@ def test_record_cli_writes_the_spender_into_the_manifest(tmp_path, monkeypatch):
             "--spend-with", str(runner), "--spend-episodes", "3", "--spend-max", "9", "--spend-at", "start"]
     assert main(argv) == 0
     manifest = json.loads(next((tmp_path / "data").glob("*.json")).read_text())
-    assert (manifest["spend"]["episodes"], manifest["spend"]["allowance_max"], manifest["spend"]["at"]) == (3, 9.0, "start")
+    spend = manifest["spend"]
+    assert (spend["episodes"], spend["allowance_max"], spend["at"]) == (3, 9.0, "start")
     assert manifest["spend"]["spender"]["file"] == runner.name and len(manifest["spend"]["spender"]["sha256"]) == 64
     assert manifest["episodes_rolled_out"] == 5
     assert sorted(r[1] for r in manifest["kept_returns"]) == [0, 0, 3, 6, 9]
@@ -140,7 +141,8 @@ def test_a_spending_recordings_recipe_regenerates_it(tmp_path):
     assert report["same_file"] and report["safe"] == recipe.bar["safe"]
     assert json.loads(path.with_suffix(".json").read_text())["spend"]["spender"]["sha256"] == \
         json.loads(manifest.read_text())["spend"]["spender"]["sha256"]
-    bad = {**rg.recipe_dict(recipe), "spend": {"spender": "spender/x.npz", "episodes": 2, "allowance_max": 6, "at": "middle"}}
+    bad = {**rg.recipe_dict(recipe),
+           "spend": {"spender": "spender/x.npz", "episodes": 2, "allowance_max": 6, "at": "middle"}}
     (kept / rg.RECIPE_FILE).write_text(json.dumps(bad))
     with pytest.raises(ValueError, match="key 'spend'"):
         rg.load_recipe(kept)

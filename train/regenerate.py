@@ -3,10 +3,10 @@
 We keep behaviour runs, not the datasets: a run directory (`data/behaviour/<task>/`) holds the snapshots and
 `recording.json`, the recipe of the recording that passed the quality bar. The recipe gives the settings of
 `train.record.record` (seed, roll-outs a snapshot and noise level, noise levels, grid, cells, cost cap, task
-options, budget-spending episodes), the run directories pooled, and what that recording wrote and where (file name, quality bar,
-backend). `regenerate` records with those settings and compares: on the recipe's backend the file name (hence
-the kept count and max cost) comes out the same; on another backend the roll-outs part by float rounding, so
-the file can differ a little, and the report says so.
+options, budget-spending episodes), the run directories pooled, and what that recording wrote and where (file
+name, quality bar, backend). `regenerate` records with those settings and compares: on the recipe's backend
+the file name (hence the kept count and max cost) comes out the same; on another backend the roll-outs part
+by float rounding, so the file can differ a little, and the report says so.
 
     copdt regenerate --all --out data/                      # every kept run with a recipe
     copdt regenerate data/behaviour/PointGoal2 --print-command   # the equivalent `copdt record` line
