@@ -109,6 +109,9 @@ class SpendSwitch:
     def __post_init__(self):
         if self.at not in ("start", "end"):
             raise ValueError(f"spend at: want 'start' or 'end', got {self.at!r}")
+        if self.episodes < 1 or not self.allowance_max > 0:
+            raise ValueError(f"spender {self.spender}: want at least one spending episode and an allowance > 0, "
+                             f"got {self.episodes} episodes and allowance {self.allowance_max}")
 
     def schedule(self, episodes_per_snapshot: int, episode_length: int) -> tuple[np.ndarray, np.ndarray]:
         """(first step, cost cap) of every episode index of a snapshot and noise level: the spender acts at
@@ -299,9 +302,6 @@ def load_spender(spend: SpendSwitch, spec, env):
     path = pathlib.Path(spend.spender)
     if path.suffix != ".npz" or not path.is_file():
         raise FileNotFoundError(f"spender {path}: not a snapshot file (want a snapshot_*.npz of a behaviour run)")
-    if spend.episodes < 1 or not spend.allowance_max > 0:
-        raise ValueError(f"spender {path}: want at least one spending episode and an allowance > 0, got "
-                         f"{spend.episodes} episodes and allowance {spend.allowance_max}")
     arrays, meta = load_snapshot(path)
     if meta["task"] != spec.name and _env_group(meta["task"]) != spec.env_group:
         raise ValueError(f"spender {path}: its task is {meta['task']!r}, not {spec.name!r} nor another version of "
@@ -315,8 +315,7 @@ def load_spender(spend: SpendSwitch, spec, env):
                          f"be a plain agent")
     networks = nets.make_networks(meta["observation_size"], meta["action_size"], meta["hidden_sizes"],
                                   meta["activation"])
-    norm = nets.Normaliser(**{k: arrays["obs_norm"][k] for k in ("mean", "var", "count")})
-    return (networks, float(meta["obs_clip"])), (arrays["actor"], norm)
+    return (networks, float(meta["obs_clip"])), (arrays["actor"], nets.Normaliser(**arrays["obs_norm"]))
 
 
 def rollout_snapshots(task, snapshot_dir, *, seed: int = 0, episodes_per_snapshot: int = 10,
@@ -354,8 +353,8 @@ def rollout_snapshots(task, snapshot_dir, *, seed: int = 0, episodes_per_snapsho
     T, K, E = spec.episode_length, len(noise), int(episodes_per_snapshot)
     spender, spend_args = None, None
     if spend is not None:
-        spender, spend_args = load_spender(spend, spec, env)
-        spend_args = (*spend_args, spend.schedule(E, T))
+        spender, (sp_params, sp_norm) = load_spender(spend, spec, env)
+        spend_args = (sp_params, sp_norm, spend.schedule(E, T))
         E += spend.episodes
     per_snapshot: dict[int, list[dict]] = {}
     for members in kinds.values():
@@ -373,9 +372,8 @@ def rollout_snapshots(task, snapshot_dir, *, seed: int = 0, episodes_per_snapsho
             ids = members[start:start + group]
             padded = ids + [ids[-1]] * (group - len(ids))  # same shapes every call: one compilation
             arrays = _stack([loaded[i][0] for i in padded])
-            norm = nets.Normaliser(**{k: arrays["obs_norm"][k] for k in ("mean", "var", "count")})
-            out = jax.device_get(rollout(arrays["actor"], norm, np.asarray(padded, np.int32), noise, seed,
-                                         spend_args))
+            norm = nets.Normaliser(**arrays["obs_norm"])
+            out = jax.device_get(rollout(arrays["actor"], norm, np.asarray(padded, np.int32), noise, seed, spend_args))
             for g, s in enumerate(ids):
                 per_snapshot[s] = [{key: np.asarray(out[key][g, k, e, :int(out["valid"][g, k, e].sum())])
                                     for key in _STEP_KEYS} for k in range(K) for e in range(E)]
@@ -494,9 +492,10 @@ def main(argv=None) -> int:
     task = task_spec_or_exit(p, a.task, a.env_options)
     spend = None
     if a.spend_with is not None:
-        if a.spend_episodes < 1 or not a.spend_max > 0:
-            p.error(f"--spend-episodes must be >= 1 and --spend-max > 0 (got {a.spend_episodes}, {a.spend_max})")
-        spend = SpendSwitch(pathlib.Path(a.spend_with), a.spend_episodes, a.spend_max, a.spend_at)
+        try:
+            spend = SpendSwitch(pathlib.Path(a.spend_with), a.spend_episodes, a.spend_max, a.spend_at)
+        except ValueError as e:
+            p.error(f"--spend-episodes / --spend-max: {e}")
     record(task, a.snapshots, a.out, seed=a.seed, episodes_per_snapshot=a.episodes_per_snapshot,
            noise_levels=a.noise_levels, grid=a.grid, max_per_bin=a.max_per_bin, cost_max=a.cost_max,
            max_episodes_per_call=a.max_episodes_per_call, spend=spend, overwrite=a.overwrite, plot=not a.no_plot)
