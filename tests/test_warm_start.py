@@ -40,9 +40,10 @@ def test_warm_start_loads_the_snapshot_and_the_critic_warmup_keeps_the_actor(sou
     first, after_warmup, last = (snapshots.load_snapshot(f)[0] for f in files)
     assert _equal(first["actor"], arrays["actor"]) and _equal(after_warmup["actor"], arrays["actor"])
     assert not _equal(last["actor"], arrays["actor"])  # the actor moves once the warm-up is over
-    np.testing.assert_array_equal(first["obs_norm"]["mean"], arrays["obs_norm"]["mean"])
-    # the normaliser starts from the snapshot's statistics, its weight capped at one update's batch (8 x 16)
-    assert float(arrays["obs_norm"]["count"]) > 128 and float(first["obs_norm"]["count"]) == 128.0
+    # the normaliser starts as the snapshot's, with its full weight (the count), and so moves no faster
+    # than the snapshot's own run would have moved it: after 2 updates of 8 x 16 observations
+    assert _equal(first["obs_norm"], arrays["obs_norm"])
+    assert float(after_warmup["obs_norm"]["count"]) == float(arrays["obs_norm"]["count"]) + 2 * 128
     # without the warm-up the first updates already move the actor
     train_behaviour(toy_spec(), tmp_path / "no_warmup", dataclasses.replace(cfg, critic_warmup_updates=0), seed=1,
                     verbose=False)
@@ -59,6 +60,10 @@ def test_a_plain_snapshot_starts_a_saute_run_that_acts_as_it_did_at_any_budget(s
     kernel = ts.params["actor"]["mean"]["params"]["Dense_0"]["kernel"]
     assert kernel.shape == (meta["observation_size"] + 1, 16)
     np.testing.assert_array_equal(kernel[-1], 0.0)
+    # the budget feature's statistics start as U(0, 1)'s, the others and the count as the snapshot's
+    np.testing.assert_allclose(ts.norm.mean, np.append(arrays["obs_norm"]["mean"], 0.5))
+    np.testing.assert_allclose(ts.norm.var, np.append(arrays["obs_norm"]["var"], 1.0 / 12.0), rtol=1e-6)
+    assert float(ts.norm.count) == float(arrays["obs_norm"]["count"])
     networks = nets.make_networks(2, 2, (16, 16))
     src_norm = nets.Normaliser(**arrays["obs_norm"])
     obs = jax.random.uniform(jax.random.PRNGKey(1), (32, 2), minval=-1.0, maxval=1.0)

@@ -7,15 +7,24 @@ policy's values for a few updates before the actor moves: a fresh critic's advan
 would spend its first updates undoing the snapshot.
 
 A plain snapshot can start a Sauté agent (`saute_budget_max > 0`, whose observation carries one more
-feature, the budget left, `envs.BudgetWrapper`): the first layer gets a zero row for the new feature, so the
-warm-started policy acts exactly as the snapshot did whatever its budget, and training teaches it to use the
-budget. This is the recipe for behaviour agents that sprint while budget lasts: train a fast unconstrained
-(or reckless Lagrangian) agent, then a Sauté agent from it. The new feature's normaliser statistics start
-at mean 0, variance 1.
+feature, the budget left as a fraction of budget_max, `envs.BudgetWrapper`): the first layer gets a zero row
+for the new feature, so the warm-started policy acts exactly as the snapshot did whatever its budget, and
+training teaches it to use the budget. This is the recipe for behaviour agents that sprint while budget
+lasts: train a fast unconstrained (or reckless Lagrangian) agent, then a Sauté agent from it. The new
+feature's normaliser statistics start as those of U(0, 1) (mean 1/2, variance 1/12), the range in which a
+budget left over budget_max lies.
 
-The normaliser's count is capped at one update's batch (num_envs x unroll_length): the statistics start as
-the snapshot's but follow the new run's observations within a few updates, as they would with a fresh
-normaliser.
+The normaliser keeps the snapshot's statistics with their full count, so the new run's observations move
+them only as much as they would have moved the snapshot's own run. Capping the count at one update's batch,
+as this module did before 2026-12-22, undid strong agents: every env of a new run starts its first
+episode at the task's reset (staggering shifts only the step counter), so the first batches are
+standing starts, and a normaliser weighted toward them feeds the actor inputs it was not trained on. A
+Walker2dVelocityV1 runner (snapshot 550 of `data/behaviour-partial/Walker2dVelocityV1/cpu-20261222-runner`:
+3,840-4,050 reward at cost about 860 in the 5 of 8 greedy episodes in which it did not fall) warm-started for
+25 updates of 256 envs with the capped count ran at 3,180-3,230 reward and cost 480-530; with the full count
+at 3,920-4,030 and cost 840-850, and it did not fall (this CPU, 8 greedy episodes each; with the count
+capped and the actor frozen for all 25 updates it fell in 2 of 8: the normaliser alone does it;
+`benchmarks/results/cpu-2core-20261222-record.jsonl`).
 
     actor, norm = load_warm_start(path, obs_size, action_size, config)   # ValueError names the file
 """
@@ -72,10 +81,9 @@ def load_warm_start(path: str | os.PathLike, obs_size: int, action_size: int, co
         kernel = np.asarray(layer["kernel"])
         layer["kernel"] = np.concatenate([kernel, np.zeros((1, kernel.shape[1]), kernel.dtype)], 0)
         actor["mean"] = {"params": {**actor["mean"]["params"], first: layer}}
-        norm["mean"] = np.append(norm["mean"], np.float32(0.0))
-        norm["var"] = np.append(norm["var"], np.float32(1.0))
-    count = np.minimum(norm["count"], np.float32(config.num_envs * config.unroll_length))
-    return actor, Normaliser(mean=norm["mean"], var=norm["var"], count=np.asarray(count, np.float32))
+        norm["mean"] = np.append(norm["mean"], np.float32(0.5))  # U(0, 1): the budget left / budget_max
+        norm["var"] = np.append(norm["var"], np.float32(1.0 / 12.0))
+    return actor, Normaliser(mean=norm["mean"], var=norm["var"], count=np.asarray(norm["count"], np.float32))
 
 
 __all__ = ["load_warm_start"]
