@@ -12,7 +12,7 @@ for the new feature, so the warm-started policy acts exactly as the snapshot did
 training teaches it to use the budget. This is the recipe for behaviour agents that sprint while budget
 lasts: train a fast unconstrained (or reckless Lagrangian) agent, then a Sauté agent from it. The new
 feature's normaliser statistics start as those of U(0, 1) (mean 1/2, variance 1/12), the range in which a
-budget left over budget_max lies.
+budget left over budget_max lies, and with the snapshot's count (below) they stay near them.
 
 The normaliser keeps the snapshot's statistics with their full count, so the new run's observations move
 them only as much as they would have moved the snapshot's own run. Capping the count at one update's batch,
