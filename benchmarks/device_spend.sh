@@ -8,10 +8,12 @@
 # Each item is TASK:EPISODES_PER_SNAPSHOT:MAX_PER_BIN:RUN_DIR[,RUN_DIR...][:INIT]. Its task gets a runner: a
 # PPO agent with the cost limit at 1000 (never binding), RUNNER_ARGS on top of the gpu preset, written to
 # $RUNNERS/TASK/seed0 (default runs/runners) and warm-started from INIT (a runner snapshot of an earlier call,
-# kept in the tree) when given. The runners train in parallel and stop themselves about 60 s before
-# TRAIN_LIMIT. Then device_rerecord.sh records every item's runs with its runner's last snapshot as the spender
-# (SPEND_ARGS), until DEADLINE seconds after the start. Back in $OUT: runners.tar.gz (snapshots, metrics and
-# config of each runner; no checkpoint), runner logs, and device_rerecord.sh's rerecord.tar.gz and summary.
+# kept in the tree) when given, its fresh critics learning alone for WARMUP updates (default 40: with 5, a
+# Walker2d runner fell more and more once its actor moved, docs/datasets.md). The runners train in parallel
+# and stop themselves about 60 s before TRAIN_LIMIT. Then device_rerecord.sh records every item's runs with
+# its runner's last snapshot as the spender (SPEND_ARGS), until DEADLINE seconds after the start. Back in
+# $OUT: runners.tar.gz (snapshots, metrics and config of each runner; no checkpoint), runner logs, and
+# device_rerecord.sh's rerecord.tar.gz and summary.
 set -u
 # shellcheck source=benchmarks/deadline.sh
 source "$(dirname "$0")/deadline.sh"
@@ -34,7 +36,7 @@ pids=()
 for item in "$@"; do
   IFS=: read -r task _ _ _ init <<< "$item"
   warm=()
-  [[ -n $init ]] && warm=(--ppo "init_from=$init" --ppo critic_warmup_updates=5)
+  [[ -n $init ]] && warm=(--ppo "init_from=$init" --ppo "critic_warmup_updates=${WARMUP:-40}")
   # shellcheck disable=SC2086  # RUNNER_ARGS is a word list
   ( timeout "$TRAIN_LIMIT" python benchmarks/record_all.py --tasks "$task" --runs "$RUNNERS" --skip-record \
       --time-limit "$(( TRAIN_LIMIT > 120 ? TRAIN_LIMIT - 60 : TRAIN_LIMIT / 2 ))" \
