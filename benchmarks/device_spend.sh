@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
 # Unconstrained runners, then budget-spending recordings of kept runs with them, in one call on the GPU box
-# (device tool; docs/datasets.md "Behaviour agents", budget-spending episodes).
+# (device tool; docs/datasets.md "Behaviour agents", budget-spending episodes; for robots with 0.05 s steps:
+# HalfCheetah, Ant; on Walker2d and Hopper 80 steps are too short to sprint in).
 #   OUT=$OUT TRAIN_LIMIT=400 DEADLINE=570 RUNNER_ARGS="--ppo num_envs=256 --ppo num_minibatches=8 --ppo update_epochs=4 \
 #     --ppo hidden_sizes=64,64 --ppo num_updates=3000 --ppo snapshot_every=25" \
 #     SPEND_ARGS="--spend-episodes 10 --spend-max 120 --spend-at end" bash benchmarks/device_spend.sh \
-#     Walker2dVelocityV1:10:10:data/behaviour-partial/Walker2dVelocityV1/cpu-20261218-saute[:INIT] ...
+#     AntVelocityV1:10:10:data/behaviour-partial/AntVelocityV1/h200-20261219[:INIT] ...
 # Each item is TASK:EPISODES_PER_SNAPSHOT:MAX_PER_BIN:RUN_DIR[,RUN_DIR...][:INIT]. Its task gets a runner: a
 # PPO agent with the cost limit at 1000 (never binding), RUNNER_ARGS on top of the gpu preset, written to
 # $RUNNERS/TASK/seed0 (default runs/runners) and warm-started from INIT (a runner snapshot of an earlier call,

@@ -83,7 +83,7 @@ def load_warm_start(path: str | os.PathLike, obs_size: int, action_size: int, co
         actor["mean"] = {"params": {**actor["mean"]["params"], first: layer}}
         norm["mean"] = np.append(norm["mean"], np.float32(0.5))  # U(0, 1): the budget left / budget_max
         norm["var"] = np.append(norm["var"], np.float32(1.0 / 12.0))
-    return actor, Normaliser(mean=norm["mean"], var=norm["var"], count=np.asarray(norm["count"], np.float32))
+    return actor, Normaliser(**norm)
 
 
 __all__ = ["load_warm_start"]
