@@ -6,7 +6,9 @@
 #     --ppo hidden_sizes=64,64 --ppo num_updates=3000 --ppo snapshot_every=25" \
 #     SPEND_ARGS="--spend-episodes 10 --spend-max 120 --spend-at end" bash benchmarks/device_spend.sh \
 #     AntVelocityV1:10:10:data/behaviour-partial/AntVelocityV1/h200-20261219[:INIT] ...
-# Each item is TASK:EPISODES_PER_SNAPSHOT:MAX_PER_BIN:RUN_DIR[,RUN_DIR...][:INIT]. Its task gets a runner: a
+# Each item is TASK:EPISODES_PER_SNAPSHOT:MAX_PER_BIN:RUN_DIR[,RUN_DIR...][:INIT|:@OTHER]; with :@OTHER the item
+# trains no runner of its own and records with the runner of item OTHER (a task whose reward is the same, as
+# Ant V0 and V2 with V1's: one runner alone on the card learns faster than three beside each other). Else its task gets a runner: a
 # PPO agent with the cost limit at 1000 (never binding), RUNNER_ARGS on top of the gpu preset, written to
 # $RUNNERS/TASK/seed0 (default runs/runners) and warm-started from INIT (a runner snapshot of an earlier call,
 # kept in the tree) when given, its fresh critics learning alone for WARMUP updates (default 40: with 5, a
@@ -24,18 +26,28 @@ DEADLINE=${DEADLINE:-570}
 RUNNERS=${RUNNERS:-runs/runners}
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
 start=$(date +%s)
-(( $# )) || { echo "device_spend.sh: no items (TASK:EPISODES_PER_SNAPSHOT:MAX_PER_BIN:RUN_DIR[,RUN_DIR...][:INIT])"; exit 2; }
+(( $# )) || { echo "device_spend.sh: no items (TASK:EPISODES_PER_SNAPSHOT:MAX_PER_BIN:RUN_DIR[,RUN_DIR...][:INIT|:@OTHER])"; exit 2; }
 for item in "$@"; do  # every item checked before anything trains
   IFS=: read -r task episodes max_per_bin dirs init <<< "$item"
   if [[ -z $task || ! $episodes =~ ^[0-9]+$ || ! $max_per_bin =~ ^[0-9]+$ || -z $dirs ]]; then
-    echo "device_spend.sh: item '$item' is not TASK:EPISODES_PER_SNAPSHOT:MAX_PER_BIN:RUN_DIR[,RUN_DIR...][:INIT]"; exit 2
+    echo "device_spend.sh: item '$item' is not TASK:EPISODES_PER_SNAPSHOT:MAX_PER_BIN:RUN_DIR[,RUN_DIR...][:INIT|:@OTHER]"; exit 2
   fi
-  [[ -z $init || -f $init ]] || { echo "device_spend.sh: item '$item': INIT $init is not a file"; exit 2; }
+  if [[ $init == @* ]]; then
+    own=0
+    for other in "$@"; do
+      IFS=: read -r t _ _ _ i <<< "$other"
+      [[ $t == "${init#@}" && $i != @* ]] && own=1
+    done
+    (( own )) || { echo "device_spend.sh: item '$item': no item of task ${init#@} trains a runner"; exit 2; }
+  else
+    [[ -z $init || -f $init ]] || { echo "device_spend.sh: item '$item': INIT $init is not a file"; exit 2; }
+  fi
 done
 mkdir -p logs
 pids=()
 for item in "$@"; do
   IFS=: read -r task _ _ _ init <<< "$item"
+  [[ $init == @* ]] && continue
   warm=()
   [[ -n $init ]] && warm=(--ppo "init_from=$init" --ppo "critic_warmup_updates=${WARMUP:-40}")
   # shellcheck disable=SC2086  # RUNNER_ARGS is a word list
@@ -49,10 +61,12 @@ wait_for_jobs "$start" "$TRAIN_LIMIT" "${pids[@]}"
 tar czf "$OUT/runners.tar.gz" --exclude=checkpoint "$RUNNERS" logs 2>/dev/null
 items=()
 for item in "$@"; do
-  IFS=: read -r task episodes max_per_bin dirs _ <<< "$item"
-  last=$(ls "$RUNNERS/$task/seed0"/snapshot_*.npz 2>/dev/null | tail -n 1)
-  if [[ -z $last ]]; then echo "[$task] the runner wrote no snapshot: not recorded"; continue; fi
-  echo "[$task] spender $last: $(tail -n 1 "$RUNNERS/$task/seed0/metrics.jsonl" | cut -c1-200)"
+  IFS=: read -r task episodes max_per_bin dirs init <<< "$item"
+  runner=$task
+  [[ $init == @* ]] && runner=${init#@}
+  last=$(ls "$RUNNERS/$runner/seed0"/snapshot_*.npz 2>/dev/null | tail -n 1)
+  if [[ -z $last ]]; then echo "[$task] the runner of $runner wrote no snapshot: not recorded"; continue; fi
+  echo "[$task] spender $last: $(tail -n 1 "$RUNNERS/$runner/seed0/metrics.jsonl" | cut -c1-200)"
   items+=("$task:$episodes:$max_per_bin:$dirs:$last")
 done
 (( ${#items[@]} )) || exit 1
