@@ -2,14 +2,16 @@
 # Unconstrained runners, then budget-spending recordings of kept runs with them, in one call on the GPU box
 # (device tool; docs/datasets.md "Behaviour agents", budget-spending episodes; for robots with 0.05 s steps:
 # HalfCheetah, Ant; on Walker2d and Hopper 80 steps are too short to sprint in).
-#   OUT=$OUT TRAIN_LIMIT=400 DEADLINE=570 RUNNER_ARGS="--ppo num_envs=256 --ppo num_minibatches=8 --ppo update_epochs=4 \
-#     --ppo hidden_sizes=64,64 --ppo num_updates=3000 --ppo snapshot_every=25" \
+#   OUT=$OUT TRAIN_LIMIT=330 DEADLINE=590 WARMUP=10 RUNNER_ARGS="--ppo num_envs=2048 --ppo unroll_length=16 \
+#     --ppo num_minibatches=16 --ppo update_epochs=4 --ppo hidden_sizes=64,64 --ppo num_updates=3000" \
 #     SPEND_ARGS="--spend-episodes 10 --spend-max 120 --spend-at end" bash benchmarks/device_spend.sh \
-#     AntVelocityV1:10:10:data/behaviour-partial/AntVelocityV1/h200-20261219[:INIT] ...
+#     AntVelocityV1:10:10:RUN_DIR_V1[:INIT] AntVelocityV0:10:10:RUN_DIR_V0:@AntVelocityV1 ...
+# (on 2026-12-22 the Ant runner trained at 29.5k env steps/s alone on an H100, and the three Ant recordings
+# took 218-224 s at once after it: leave them that long before DEADLINE.)
 # Each item is TASK:EPISODES_PER_SNAPSHOT:MAX_PER_BIN:RUN_DIR[,RUN_DIR...][:INIT|:@OTHER]; with :@OTHER the item
 # trains no runner of its own and records with the runner of item OTHER (a task whose reward is the same, as
-# Ant V0 and V2 with V1's: one runner alone on the card learns faster than three beside each other). Else its task gets a runner: a
-# PPO agent with the cost limit at 1000 (never binding), RUNNER_ARGS on top of the gpu preset, written to
+# Ant V0 and V2 with V1's: one runner alone on the card learns faster than three beside each other).
+# Else its task gets a runner: a PPO agent with the cost limit at 1000 (never binding), RUNNER_ARGS on top of the gpu preset, written to
 # $RUNNERS/TASK/seed0 (default runs/runners) and warm-started from INIT (a runner snapshot of an earlier call,
 # kept in the tree) when given, its fresh critics learning alone for WARMUP updates (default 40: with 5, a
 # Walker2d runner fell more and more once its actor moved, docs/datasets.md). The runners train in parallel
