@@ -43,6 +43,27 @@ def test_pid_update_hand_computed():
     assert float(capped.lagrangian) == 2.0
 
 
+def test_capped_pid_integral_does_not_wind_up():
+    # 50 updates at cost 300 over a limit of 100 with lambda capped at 2: the integral stops at 2 / Ki = 400
+    # (uncapped it would reach 50 * 200 = 10,000, lambda 50)
+    s = pid_init()
+    for _ in range(50):
+        s = pid_update(s, 300.0, 100.0, **GAINS, lagrangian_max=2.0)
+    assert float(s.lagrangian) == 2.0 and float(s.integral) == pytest.approx(400.0)
+    # the cost falls to 0: e = -100, integral 300, lambda relu(0.05 * -100 + 0.005 * 300 + 0) = 0 at once,
+    # and the integral empties in three more updates; without the clamp lambda would stay at the cap
+    s = pid_update(s, 0.0, 100.0, **GAINS, lagrangian_max=2.0)
+    assert float(s.integral) == pytest.approx(300.0) and float(s.lagrangian) == 0.0
+    for _ in range(3):
+        s = pid_update(s, 0.0, 100.0, **GAINS, lagrangian_max=2.0)
+    assert float(s.integral) == 0.0
+    wound = pid_init()
+    for _ in range(50):
+        wound = pid_update(wound, 300.0, 100.0, **GAINS)
+    wound = pid_update(wound, 0.0, 100.0, **GAINS)
+    assert float(wound.integral) == pytest.approx(9900.0) and float(wound.lagrangian) == pytest.approx(44.5)
+
+
 def _smoothed_pid_reference(costs, limits, kp, ki, kd, a_p, a_d):
     """Stooke et al.'s PID Lagrangian with EMA-smoothed P and D inputs, in plain Python floats."""
     lams, integral, prev_q, P, Q = [], 0.0, 0.0, None, None

@@ -2,13 +2,16 @@
 schedule DSRL's behaviour agents followed (`cost_limit_scheduler` of DSRL's training scripts).
 
 PID step, with error e_k = J_c - d (mean episode cost minus the current cost limit) and relu = max(0, .):
-    integral_k = relu(integral_{k-1} + e_k)
-    lambda_k   = relu(Kp * p_k + Ki * integral_k + Kd * relu(q_k - q_{k-1}))
+    integral_k = relu(integral_{k-1} + e_k)                  (<= lambda_max / Ki with a cap, see below)
+    lambda_k   = relu(Kp * p_k + Ki * integral_k + Kd * relu(q_k - q_{k-1}))   (<= lambda_max)
 where p_k, q_k are the errors of exponentially smoothed costs (Stooke et al.'s alpha_p, alpha_d):
     P_k = a_p P_{k-1} + (1 - a_p) J_c,  p_k = P_k - d;   Q_k = a_d Q_{k-1} + (1 - a_d) J_c,  q_k = Q_k - d
 (both start at the first measurement; q_0 = 0). With a_p = a_d = 0 (the default) p_k = q_k = e_k: FSRL's
 step. Smoothing matters when few long episodes end per update (locomotion: 10-30 of 1,000 steps), where the
 derivative term otherwise turns the noise of J_c into multiplier spikes far below the limit.
+A cap lambda_max also clamps the integral at lambda_max / Ki (anti-windup): capping lambda alone let a
+CarCircle2 run's integral grow on while lambda sat at the cap, so lambda stayed there for a hundred updates
+after the cost had fallen to 0 and the agent stood still (docs/datasets.md, 2026-12-22).
 Everything is a pure function of a `PIDState` pytree, so it runs inside `lax.scan`.
 """
 
@@ -46,7 +49,7 @@ def pid_update(state: PIDState, ep_cost: jax.Array, cost_limit: jax.Array, *, kp
     `p_smoothing` / `d_smoothing` in [0, 1): Stooke et al.'s alpha_p / alpha_d (0: none, FSRL).
     `active` (bool scalar) false leaves the state unchanged (no episode finished in this update: there is no
     cost measurement, as a DSRL epoch without finished episodes would have none). `lagrangian_max` caps
-    lambda (None: no cap, as FSRL).
+    lambda and the integral's share Ki * integral (None: no cap, as FSRL).
     """
     for name, a in (("p_smoothing", p_smoothing), ("d_smoothing", d_smoothing)):
         if not 0.0 <= a < 1.0:
@@ -58,6 +61,8 @@ def pid_update(state: PIDState, ep_cost: jax.Array, cost_limit: jax.Array, *, kp
     error, error_d = cost_p - limit, cost_d - limit
     diff = jnp.maximum(error_d - state.prev_error, 0.0)
     integral = jnp.maximum(state.integral + (cost - limit), 0.0)
+    if lagrangian_max is not None and ki > 0:
+        integral = jnp.minimum(integral, lagrangian_max / ki)
     lam = jnp.maximum(kp * error + ki * integral + kd * diff, 0.0)
     if lagrangian_max is not None:
         lam = jnp.minimum(lam, lagrangian_max)

@@ -17,7 +17,8 @@ class PPOLagConfig:
     num_minibatches minibatches over them. Snapshots every `snapshot_every` updates (must divide num_updates).
     Cost limit: cost_limit_start -> cost_limit_end, linear over [schedule_start, schedule_end] x num_updates;
     falling (reckless -> cautious, DSRL's HalfCheetah 250 -> 10) or rising (DSRL's Ant 20 -> 300).
-    PID gains as DSRL (Kp 0.05, Ki 0.005, Kd 0.1); lagrangian_max None = no cap; pid_p_smoothing /
+    PID gains as DSRL (Kp 0.05, Ki 0.005, Kd 0.1); lagrangian_max None = no cap (a cap also clamps the
+    integral at lagrangian_max / Ki, train/lagrangian.py); pid_p_smoothing /
     pid_d_smoothing: EMA factors of the cost seen by the P and D terms (Stooke et al.'s alpha_p / alpha_d;
     0 = none, FSRL; `train.lagrangian`).
     reward_scale / cost_scale multiply r / c for the critics only (advantages are standardised anyway).
