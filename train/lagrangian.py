@@ -10,8 +10,9 @@ where p_k, q_k are the errors of exponentially smoothed costs (Stooke et al.'s a
 step. Smoothing matters when few long episodes end per update (locomotion: 10-30 of 1,000 steps), where the
 derivative term otherwise turns the noise of J_c into multiplier spikes far below the limit.
 A cap lambda_max also clamps the integral at lambda_max / Ki (anti-windup): capping lambda alone let a
-CarCircle2 run's integral grow on while lambda sat at the cap, so lambda stayed there for a hundred updates
-after the cost had fallen to 0 and the agent stood still (docs/datasets.md, 2026-12-22).
+CarCircle2 run's integral grow on while lambda sat at the cap, so lambda stayed there after the cost had
+fallen to 0 and the agent stood still (updates 140-160 of a probe; with the clamp lambda was 0 by update
+140; benchmarks/results/cpu-2core-20261222-probes.jsonl).
 Everything is a pure function of a `PIDState` pytree, so it runs inside `lax.scan`.
 """
 
