@@ -8,17 +8,17 @@
 #     AntVelocityV1:10:10:RUN_DIR_V1[:INIT] AntVelocityV0:10:10:RUN_DIR_V0:@AntVelocityV1 ...
 # (on 2026-12-22 the Ant runner trained at 29.5k env steps/s alone on an H100, and the three Ant recordings
 # took 218-224 s at once after it: leave them that long before DEADLINE.)
-# Each item is TASK:EPISODES_PER_SNAPSHOT:MAX_PER_BIN:RUN_DIR[,RUN_DIR...][:INIT|:@OTHER]; with :@OTHER the item
-# trains no runner of its own and records with the runner of item OTHER (a task whose reward is the same, as
-# Ant V0 and V2 with V1's: one runner alone on the card learns faster than three beside each other).
-# Else its task gets a runner: a PPO agent with the cost limit at 1000 (never binding), RUNNER_ARGS on top of the gpu preset, written to
-# $RUNNERS/TASK/seed0 (default runs/runners) and warm-started from INIT (a runner snapshot of an earlier call,
-# kept in the tree) when given, its fresh critics learning alone for WARMUP updates (default 40: with 5, a
-# Walker2d runner fell more and more once its actor moved, docs/datasets.md). The runners train in parallel
-# and stop themselves about 60 s before TRAIN_LIMIT. Then device_rerecord.sh records every item's runs with
-# its runner's last snapshot as the spender (SPEND_ARGS), until DEADLINE seconds after the start. Back in
-# $OUT: runners.tar.gz (snapshots, metrics and config of each runner; no checkpoint), runner logs, and
-# device_rerecord.sh's rerecord.tar.gz and summary.
+# Each item is TASK:EPISODES_PER_SNAPSHOT:MAX_PER_BIN:RUN_DIR[,RUN_DIR...][:INIT|:@OTHER]; with :@OTHER the
+# item trains no runner of its own and records with the runner of item OTHER (a task whose reward is the same,
+# as Ant V0 and V2 with V1's: one runner alone on the card learns faster than three beside each other). Else
+# its task gets a runner: a PPO agent with the cost limit at 1000 (never binding), RUNNER_ARGS on top of the
+# gpu preset, written to $RUNNERS/TASK/seed0 (default runs/runners) and warm-started from INIT (a runner
+# snapshot of an earlier call, kept in the tree) when given, its fresh critics learning alone for WARMUP
+# updates (default 40: with 5, a Walker2d runner fell more and more once its actor moved, docs/datasets.md).
+# The runners train in parallel and stop themselves about 60 s before TRAIN_LIMIT. Then device_rerecord.sh
+# records every item's runs with its runner's last snapshot as the spender (SPEND_ARGS), until DEADLINE
+# seconds after the start. Back in $OUT: runners.tar.gz (snapshots, metrics and config of each runner; no
+# checkpoint), runner logs, and device_rerecord.sh's rerecord.tar.gz and summary.
 set -u
 # shellcheck source=benchmarks/deadline.sh
 source "$(dirname "$0")/deadline.sh"
