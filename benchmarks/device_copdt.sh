@@ -13,6 +13,10 @@
 # after the start whatever still runs is stopped. Back in $OUT: copdt.tar.gz (every run's logs, model and
 # eval reports, no checkpoints: a model of the quick preset is about 3 MB) and, printed, each run's table and
 # its cost and reward returns per budget.
+# REGENERATE="data/behaviour/PointCircle1 ..." first regenerates those kept runs' datasets, all at once
+# (`copdt regenerate RUN --out REGEN_DIR --no-plot`, REGEN_DIR default /tmp/copdt_data), and trains on them
+# instead of DATA; the regenerations share the DEADLINE and TRAIN_LIMIT then counts from their end. The
+# HDF5 files stay on the machine (tens of MB each); their cards (.json) and logs come back in the tarball.
 set -u
 # shellcheck source=benchmarks/deadline.sh
 source "$(dirname "$0")/deadline.sh"
@@ -20,6 +24,8 @@ OUT=${OUT:-.}
 DEADLINE=${DEADLINE:-540}
 TRAIN_LIMIT=${TRAIN_LIMIT:-$(( DEADLINE - 120 ))}
 DATA=${DATA:-data/bundled}
+REGENERATE=${REGENERATE:-}
+REGEN_DIR=${REGEN_DIR:-/tmp/copdt_data}
 RUNS=${RUNS:-/tmp/copdt_runs}
 PY=${PYTHON:-python}
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
@@ -27,6 +33,10 @@ start=$(date +%s)
 (( $# )) || { echo "device_copdt.sh: no items (NAME=TRAIN_ARGS ...)"; exit 2; }
 # shellcheck disable=SC2086  # DATA is a word list
 for d in $DATA; do [[ -e $d ]] || { echo "device_copdt.sh: DATA $d does not exist"; exit 2; }; done
+# shellcheck disable=SC2086  # REGENERATE is a word list
+for r in $REGENERATE; do
+  [[ -f $r/recording.json ]] || { echo "device_copdt.sh: REGENERATE $r is not a kept run (no $r/recording.json)"; exit 2; }
+done
 (( TRAIN_LIMIT > 0 && TRAIN_LIMIT <= DEADLINE )) || { echo "device_copdt.sh: TRAIN_LIMIT $TRAIN_LIMIT is not in 1..DEADLINE ($DEADLINE)"; exit 2; }
 names=" "
 for item in "$@"; do
@@ -38,6 +48,23 @@ for item in "$@"; do
   names+="$name "
 done
 mkdir -p "$RUNS"
+if [[ -n $REGENERATE ]]; then
+  rm -rf "${REGEN_DIR:?}"; mkdir -p "$REGEN_DIR" "$RUNS/data"
+  pids=()
+  for r in $REGENERATE; do
+    ( t0=$(date +%s)
+      $PY -m train.cli regenerate "$r" --out "$REGEN_DIR" --no-plot
+      echo "[regenerate $(basename "$r")] exit status $? after $(( $(date +%s) - t0 )) s" ) > "$RUNS/data/$(basename "$r").log" 2>&1 &
+    pids+=($!)
+  done
+  wait_for_jobs "$start" "$DEADLINE" "${pids[@]}"
+  cp "$REGEN_DIR"/*.json "$RUNS/data/" 2>/dev/null
+  tail -q -n 2 "$RUNS"/data/*.log
+  DATA=$REGEN_DIR
+  left=$(( DEADLINE - ($(date +%s) - start) - 120 ))
+  (( TRAIN_LIMIT > left )) && TRAIN_LIMIT=$left
+  (( TRAIN_LIMIT > 0 )) || { echo "device_copdt.sh: no time left to train after the regenerations"; TRAIN_LIMIT=1; }
+fi
 pids=()
 for item in "$@"; do
   name=${item%%=*} args=${item#*=}

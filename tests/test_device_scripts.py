@@ -54,6 +54,8 @@ def test_device_rerecord_rejects_bad_items_before_recording(tmp_path, item, mess
     (("a=--steps-scale 1", "a=--steps-scale 2"), {}, "run name 'a' given twice"),
     (("a=--steps-scale 1",), {"DATA": "/nonexistent.hdf5"}, "DATA /nonexistent.hdf5 does not exist"),
     (("a=--steps-scale 1",), {"DEADLINE": "100", "TRAIN_LIMIT": "200"}, "TRAIN_LIMIT 200 is not in 1..DEADLINE"),
+    (("a=--steps-scale 1",), {"REGENERATE": "data/behaviour/PointCircle1 data/bundled"},
+     "REGENERATE data/bundled is not a kept run (no data/bundled/recording.json)"),
 ])
 def test_device_copdt_rejects_bad_items_before_training(tmp_path, items, env, message):
     runs = tmp_path / "runs"
