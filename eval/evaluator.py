@@ -35,13 +35,20 @@ SETTINGS = {
 }
 
 ENV_BATCHING = ("vmap", "sequential")
+RTG_SOURCES = ("cprtg", "fixed")
 
 
 @dataclasses.dataclass(frozen=True)
 class EvalOptions:
     """What to evaluate and how. beta_start / beta_end / action / num_rtg_samples override the model's
     DeployConfig (Eq. 10's schedule falls from beta_start at the full budget to beta_end once it is spent, so
-    beta_start sets the CPRTG quantile until cost is incurred, beta_end after)."""
+    beta_start sets the CPRTG quantile until cost is incurred, beta_end after).
+
+    rtg: where the DT's RTG token comes from. None: the model's own mode; "cprtg": q_phi's beta-quantile
+    (Algorithm 2; needs a model trained with q_phi); "fixed": CDT's hand-set target return, decreased by the
+    rewards received (OSRL's rollout), the target at budget b being the best reward return of the task's data
+    at cost <= b (`target_returns`). "fixed" on a CoPDT model is the W/o CP ablation at deployment, without
+    retraining: the same DT, given oracle targets in place of the CPRTG tokens."""
 
     budgets: tuple[float, ...] = (10.0, 20.0, 40.0, 80.0)
     episodes: int = 20
@@ -51,6 +58,7 @@ class EvalOptions:
     beta_start: float | None = None
     action: str | None = None  # "mean" | "sample"
     num_rtg_samples: int | None = None
+    rtg: str | None = None  # None | "cprtg" | "fixed"
     max_parallel: int = 4096
     episode_length: int | None = None  # None: each task's own time limit
     # "vmap": the env step is vectorised over episodes; "sequential": rows one after another inside the graph
@@ -97,14 +105,26 @@ def target_returns(model, task_index: int, budgets: Sequence[float]) -> np.ndarr
     return np.array([ret[cost <= b].max() if (cost <= b).any() else ret.max() for b in budgets], np.float32)
 
 
-def _deploy_config(model, opts: EvalOptions):
+def deployed_config(model, opts: EvalOptions):
+    """The model's config as `opts` deploys it (DeployConfig overrides; cprtg.mode "fixed" under rtg "fixed")."""
     d = model.config.deploy
     changes = {k: v for k, v in dict(beta_end=opts.beta_end, beta_start=opts.beta_start, action=opts.action,
                                      num_rtg_samples=opts.num_rtg_samples).items() if v is not None}
     if opts.beta_start is not None:
         _validate_numbers([opts.beta_start], "beta_start", "beta_start", lambda v: 0.0 <= v <= 1.0,
                           "a quantile level in [0, 1]")
-    return model.config.replace(deploy=dataclasses.replace(d, **changes))
+    cfg = model.config.replace(deploy=dataclasses.replace(d, **changes))
+    if opts.rtg is None:
+        return cfg
+    if opts.rtg not in RTG_SOURCES:
+        raise ValueError(f"rtg must be one of {RTG_SOURCES}, got {opts.rtg!r}")
+    trained = model.config.cprtg.mode
+    if opts.rtg == "fixed":
+        return cfg.replace(cprtg=dataclasses.replace(cfg.cprtg, mode="fixed"))
+    if trained == "fixed":
+        raise ValueError(f"rtg 'cprtg' needs a model trained with q_phi; this one was trained with cprtg.mode "
+                         f"'fixed' (no q_phi): use rtg 'fixed'")
+    return cfg
 
 
 def _check_schedule(deploy, betas) -> None:
@@ -167,7 +187,7 @@ def evaluate(model, opts: EvalOptions = EvalOptions(), report_fn: Callable[[str]
     if opts.env_batching not in ENV_BATCHING:
         raise ValueError(f"env_batching must be one of {ENV_BATCHING}, got {opts.env_batching!r}")
     mesh = sharding.make_mesh() if mesh is None else mesh
-    cfg = _deploy_config(model, opts)
+    cfg = deployed_config(model, opts)
     betas = np.asarray(validate_beta_ends((cfg.deploy.beta_end,) if beta_ends is None else beta_ends), np.float64)
     _check_schedule(cfg.deploy, betas)
     names = opts.tasks or tuple(t.task for t in model.tasks)

@@ -34,6 +34,13 @@ def test_train_eval_and_sweep_write_their_reports(run, capsys):
     summary = json.loads((run / "eval" / "summary.json").read_text())
     assert summary["num_tasks"] == 1 and summary["meta"]["options"]["budgets"] == [10.0, 30.0]
     assert (run / "eval" / "budgets.png").stat().st_size > 1000
+    assert summary["meta"]["variant"] == "CoPDT" and summary["meta"]["options"]["rtg"] is None
+
+    # --rtg fixed: the same model with CDT's hand-set targets, reported as the W/o CP ablation
+    assert cli.main(["eval", str(model), "--rtg", "fixed", "--budgets", "10", *EVAL, "--out", str(run / "eval_fixed")]) == 0
+    assert "W/o CP" in capsys.readouterr().out
+    fixed = json.loads((run / "eval_fixed" / "summary.json").read_text())
+    assert fixed["meta"]["variant"] == "W/o CP" and fixed["meta"]["options"]["rtg"] == "fixed"
 
     assert cli.main(["sweep", str(model), "--beta-ends", "0.5", "0.9", "--budgets", "10", "30", *EVAL]) == 0
     points = json.loads((run / "eval" / "beta_sweep.json").read_text())

@@ -154,12 +154,12 @@ def test_beta_start_is_the_quantile_level_until_cost_is_incurred(model):
                       prompt=jax.tree.map(lambda x: x[0], model.deploy["prompts"]), target_return=jnp.float32(0.0))
 
     def tokens(opts, **deploy):
-        cfg = evaluator._deploy_config(model, opts)
+        cfg = evaluator.deployed_config(model, opts)
         cfg = cfg.replace(deploy=dataclasses.replace(cfg.deploy, **deploy))
         # no cost: C_t stays at C_1
         return np.asarray(_deployment_steps(model, cfg, lambda b: ep, obs, last_cost=0.0)(None)[1])
 
-    assert evaluator._deploy_config(model, evaluator.EvalOptions(beta_start=0.7)).deploy.beta_start == 0.7
+    assert evaluator.deployed_config(model, evaluator.EvalOptions(beta_start=0.7)).deploy.beta_start == 0.7
     for b in (0.3, 0.7):
         np.testing.assert_allclose(tokens(evaluator.EvalOptions(beta_start=b, beta_end=b)),
                                    tokens(evaluator.EvalOptions(beta_end=b), beta_form="constant"), rtol=1e-6, atol=1e-6)
@@ -171,6 +171,40 @@ def test_beta_start_is_the_quantile_level_until_cost_is_incurred(model):
         evaluator.evaluate(model, evaluator.EvalOptions(beta_start=0.5), report_fn=lambda s: None, beta_ends=(0.4, 0.9))
     with pytest.raises(ValueError, match="beta_start 1.5 must be a quantile level"):
         evaluator.evaluate(model, evaluator.EvalOptions(beta_start=1.5), report_fn=lambda s: None)
+
+
+def test_fixed_rtg_deploys_the_data_target_and_never_reads_q_phi(model):
+    """rtg "fixed" on a CoPDT model (W/o CP at deployment, no retraining): the RTG token is the budget's target,
+    the best reward return of the task's data at cost <= budget, times the task's RTG scale (constant here: no
+    reward is fed back); q_phi's parameters then change nothing, where under the model's own CPRTG tokens they
+    do; a model trained without q_phi refuses "cprtg", and an unknown source is named."""
+    obs = jax.random.normal(jax.random.PRNGKey(5), (4, envs.spec(TASK).observation_size))
+    d = model.deploy
+    ret, cost = np.asarray(d["traj_return"]), np.asarray(d["traj_cost_return"])
+    budget = float(np.median(cost))
+    target = ret[cost <= budget].max()
+    assert evaluator.target_returns(model, 0, [budget])[0] == pytest.approx(target)
+    ep = lambda b: EpisodeInput(budget=jnp.float32(budget), env=d["task_env"][0], reward_scale=d["reward_scale"][0],
+                                prompt=jax.tree.map(lambda x: x[0], d["prompts"]), target_return=jnp.float32(target))
+    other_q = dataclasses.replace(model, params={**model.params, "cprtg": jax.tree.map(
+        lambda x: x + 0.5 * jax.random.normal(jax.random.PRNGKey(9), x.shape), model.params["cprtg"])})
+    runs = {}
+    for rtg in ("fixed", None):
+        cfg = evaluator.deployed_config(model, evaluator.EvalOptions(rtg=rtg))
+        assert cfg.cprtg.mode == ("fixed" if rtg else model.config.cprtg.mode)
+        runs[rtg] = [jax.tree.map(np.asarray, _deployment_steps(m, cfg, ep, obs, last_cost=0.0)(None))
+                     for m in (model, other_q)]
+    (a_fixed, tok_fixed), (a_fixed_q, tok_fixed_q) = runs["fixed"]
+    np.testing.assert_allclose(tok_fixed, target * float(d["reward_scale"][0]), rtol=1e-6)
+    np.testing.assert_array_equal(a_fixed, a_fixed_q)
+    np.testing.assert_array_equal(tok_fixed, tok_fixed_q)
+    assert not np.allclose(runs[None][0][1], runs[None][1][1]), "q_phi's parameters did not move the CPRTG tokens"
+    fixed_model = dataclasses.replace(model, config=model.config.replace(
+        cprtg=dataclasses.replace(model.config.cprtg, mode="fixed")))
+    with pytest.raises(ValueError, match="needs a model trained with q_phi"):
+        evaluator.deployed_config(fixed_model, evaluator.EvalOptions(rtg="cprtg"))
+    with pytest.raises(ValueError, match="rtg must be one of"):
+        evaluator.deployed_config(model, evaluator.EvalOptions(rtg="oracle"))
 
 
 def test_bad_budgets_and_unknown_task(model):

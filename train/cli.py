@@ -174,7 +174,7 @@ def _eval_options(args):
     return EvalOptions(budgets=tuple(budgets), episodes=args.episodes, seeds=tuple(args.seeds),
                        tasks=tuple(args.tasks) if args.tasks else None, beta_end=args.beta_end,
                        beta_start=args.beta_start, action=args.action,
-                       num_rtg_samples=args.rtg_samples, max_parallel=args.max_parallel,
+                       num_rtg_samples=args.rtg_samples, rtg=args.rtg, max_parallel=args.max_parallel,
                        episode_length=args.episode_length, env_batching=args.env_batching)
 
 
@@ -194,7 +194,8 @@ def _evaluate_and_report(model_dir, args, out_dir) -> dict:
     if not _is_primary():  # process 0 writes the reports of a multi-process run
         return summary
     from copdt_jax.config import variant_label
-    label = variant_label(model.config)
+    from eval.evaluator import deployed_config
+    label = variant_label(deployed_config(model, opts))  # e.g. "W/o CP" for a CoPDT model under --rtg fixed
     paths = report.write_reports(str(out_dir), rows, summary, {**meta, "variant": label}, title=label)
     print(report.markdown_table(summary, label))
     print(f"reports: {', '.join(paths.values())}")
@@ -257,6 +258,10 @@ def _add_eval_args(p, episodes=20, seeds=(0, 1, 2), with_out=True):
                         "conservative from the first step; beta_end takes over as the budget is spent)")
     p.add_argument("--action", choices=("mean", "sample"), help="Gaussian mean (OSRL) or a sample (Algorithm 2)")
     p.add_argument("--rtg-samples", type=int, help="X, the number of q_phi samples per step")
+    p.add_argument("--rtg", choices=("cprtg", "fixed"),
+                   help="RTG tokens from q_phi's beta-quantile (cprtg, CoPDT) or CDT's hand-set targets, the best "
+                        "return of the data within the budget (fixed: on a CoPDT model the W/o CP ablation without "
+                        "retraining); default: the model's own")
     p.add_argument("--max-parallel", type=int, default=4096, help="episodes run at once (memory bound)")
     p.add_argument("--episode-length", type=int, help="cap on episode length (default: the task's time limit)")
     p.add_argument("--env-batching", choices=ENV_BATCHING, default="vmap",
