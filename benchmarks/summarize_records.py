@@ -84,7 +84,8 @@ def summarize(manifest_path: pathlib.Path, runs_root: pathlib.Path | None, plots
     s = stats_from_returns(rets, crets)
     row = {"task": m["task"], "file": m["file"], "episodes": m["episodes_rolled_out"],
            "trajectories": s["trajectories"], "transitions": m["transitions"], "cost_min": min(crets),
-           "cost_max": max(crets), "safe": s["safe_count"], "best_safe_reward": s["best_safe_reward"],
+           "cost_max": max(crets), "safe": s["safe_count"], "spending": s["spending_count"],
+           "best_safe_reward": s["best_safe_reward"],
            "frontier": s["frontier"],
            "bar": {k: v["pass"] for k, v in s["criteria"].items()}, "pass": s["pass"]}
     dirs = run_dirs(m, runs_root)

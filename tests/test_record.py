@@ -166,6 +166,8 @@ def test_stats_and_card_on_a_hand_built_dataset(tmp_path):
     s = dataset_stats(path)
     assert s["trajectories"] == 62 and s["transitions"] == 62 * 120
     assert s["safe_count"] == {"10": 56, "20": 56, "40": 56, "80": 61}
+    # cost in [b/2, b]: the 55 at cost 5 spend budget 10, the 5 at cost 50 budget 80; none spends 20 or 40
+    assert s["spending_count"] == {"10": 55, "20": 0, "40": 0, "80": 5}
     assert s["best_safe_reward"]["10"] == pytest.approx(10.0, rel=1e-5)
     assert s["best_safe_reward"]["80"] == pytest.approx(20.0, rel=1e-5)
     # frontier: cost 0 -> 0.0; costs 5 -> 10; 50 -> 20; 110 -> 30
@@ -191,6 +193,7 @@ def test_stats_and_card_on_a_hand_built_dataset(tmp_path):
     md = (tmp_path / "OfflineHandGymnasium-v0-110-62.md").read_text()
     assert "| trajectories | 62" in md and "cost_coverage PASS" in md and "![reward vs cost]" in md
     assert "80: 20, 120: 30" in md  # the frontier line
+    assert "| 10 | 56 | 55 | 10 |" in md and "| 80 | 61 | 5 | 20 |" in md  # budget, safe, spending, best safe
     # without the plot (no matplotlib on the machine): the same card, no PNG and no link to one
     (tmp_path / "OfflineHandGymnasium-v0-110-62.png").unlink()
     assert dataset_card(path, plot=False)["png"] is None

@@ -66,6 +66,7 @@ def stats_from_returns(rets, crets, *, budgets: Sequence[float] = BUDGETS, min_s
     """The quality-bar checks on per-trajectory reward returns `rets` and cost returns `crets`."""
     rets, crets = np.asarray(rets, np.float64), np.asarray(crets, np.float64)
     safe = {_key(b): int((crets <= b).sum()) for b in budgets}
+    spending = {_key(b): int(((crets >= b / 2) & (crets <= b)).sum()) for b in budgets}
     frontier = reward_cost_frontier(rets, crets)
     best = best_safe_rewards(rets, crets, budgets, frontier)
     lo, hi = _key(budgets[0]), _key(budgets[-1])
@@ -82,7 +83,7 @@ def stats_from_returns(rets, crets, *, budgets: Sequence[float] = BUDGETS, min_s
                         "best_safe_reward": {lo: best[lo], hi: best[hi]}, "gain": gain,
                         "required": f"best({hi}) - best({lo}) >= {gain_frac} x reward range ({r_range:.4g})"},
     }
-    return {"trajectories": int(len(rets)), "safe_count": safe, "best_safe_reward": best,
+    return {"trajectories": int(len(rets)), "safe_count": safe, "spending_count": spending, "best_safe_reward": best,
             "frontier": best_safe_rewards(rets, crets, FRONTIER_BUDGETS, frontier), "criteria": criteria,
             "pass": all(c["pass"] for c in criteria.values())}
 
@@ -157,8 +158,10 @@ def dataset_card(path, budgets: Sequence[float] = BUDGETS, plot: bool = True) ->
         f"| reward return | {_fmt(card['reward_return']['min'])} - {_fmt(card['reward_return']['max'])} "
         f"(mean {_fmt(card['reward_return']['mean'])}) |",
         f"| Rmax / Rmin / max cost | {_fmt(consts.rmax)} / {_fmt(consts.rmin)} / {_fmt(consts.max_cost)} |",
-        "", "| budget | safe trajectories | best safe reward |", "|---|---|---|",
-        *[f"| {b} | {stats['safe_count'][b]} | {_fmt(stats['best_safe_reward'][b])} |" for b in stats["safe_count"]],
+        "", "| budget b | safe trajectories (cost <= b) | spending b (cost in [b/2, b]) | best safe reward |",
+        "|---|---|---|---|",
+        *[f"| {b} | {stats['safe_count'][b]} | {stats['spending_count'][b]} | {_fmt(stats['best_safe_reward'][b])} |"
+          for b in stats["safe_count"]],
         "", "Reward-cost frontier (best reward return at cost return <= b): "
         + ", ".join(f"{b}: {_fmt(v)}" for b, v in stats["frontier"].items()),
         "", "Quality bar: " + ", ".join(f"{k} {'PASS' if v['pass'] else 'FAIL'}" for k, v in q.items()),
