@@ -11,8 +11,8 @@
 # each run is evaluated (`copdt eval RUN/model EVAL_ARGS`, budgets 10/20/40/80 by default) as soon as its
 # training ends. TRAIN_LIMIT (default DEADLINE - 120) stops a training that runs longer; at DEADLINE seconds
 # after the start whatever still runs is stopped. Back in $OUT: copdt.tar.gz (every run's logs, model and
-# eval reports, no checkpoints: a model of the quick preset is about 3 MB) and, printed, each run's table and
-# its cost and reward returns per budget.
+# eval reports, no checkpoints: a model of the quick preset is about 3 MB) and, printed, each run's tables
+# (per task, then cost and reward returns per budget: eval/table.md).
 # REGENERATE="data/behaviour/PointCircle1 ..." first regenerates those kept runs' datasets, all at once
 # (`copdt regenerate RUN --out REGEN_DIR --no-plot`, REGEN_DIR default /tmp/copdt_data), and trains on them
 # instead of DATA; the regenerations share the DEADLINE and TRAIN_LIMIT then counts from their end. The
@@ -86,9 +86,4 @@ for item in "$@"; do
   echo "== $name: ${item#*=}"
   grep -h "^\[codecs\]\|^\[prompt\]\|^\[policy\]\|exit status\|done after\|rror" "$RUNS/$name.log" | tail -n 8
   [[ -f $RUNS/$name/eval/table.md ]] && cat "$RUNS/$name/eval/table.md"
-  [[ -f $RUNS/$name/eval/summary.json ]] && $PY -c "
-import json, sys
-for r in json.load(open(sys.argv[1]))['per_budget']:
-    print(f\"{r['task']} budget {r['budget']:g}: cost {r['cost_return']:.1f}, reward {r['reward_return']:.1f}\")" \
-    "$RUNS/$name/eval/summary.json"
 done

@@ -89,6 +89,19 @@ def markdown_table(summary: Mapping, title: str = "CoPDT") -> str:
     return "\n".join(lines) + "\n"
 
 
+def budget_table(summary: Mapping) -> str:
+    """One row per (task, budget): mean cost and reward return and their normalised scores (bold: the mean
+    cost return is within that budget). Whether the cost follows the budget shows here, not in the per-task
+    averages of `markdown_table`."""
+    lines = ["| task | budget | cost return | reward return | normalised reward | normalised cost |",
+             "|---|---|---|---|---|---|"]
+    for e in summary["per_budget"]:
+        nc = f"{e['normalized_cost']:.2f}"
+        lines.append(f"| {e['task']} | {e['budget']:g} | {e['cost_return']:.1f} | {e['reward_return']:.1f} | "
+                     f"{e['normalized_reward']:.2f} | {f'**{nc}**' if e['normalized_cost'] <= 1.0 else nc} |")
+    return "\n".join(lines) + "\n"
+
+
 def _umask() -> int:
     mask = os.umask(0o022)
     os.umask(mask)
@@ -121,7 +134,8 @@ def atomic_write(path: str, text: str) -> None:
 
 def write_reports(out_dir: str, rows: Sequence[Mapping], summary: Mapping, meta: Mapping | None = None,
                   title: str = "CoPDT") -> dict[str, str]:
-    """Writes episodes.csv, summary.json, table.md (each atomically) and the budget plot; returns paths."""
+    """Writes episodes.csv, summary.json, table.md (the per-task table, then the per-budget one; each file
+    atomically) and the budget plot; returns paths."""
     import io
     paths = {k: os.path.join(out_dir, v) for k, v in
              dict(csv="episodes.csv", json="summary.json", table="table.md", plot="budgets.png").items()}
@@ -131,7 +145,7 @@ def write_reports(out_dir: str, rows: Sequence[Mapping], summary: Mapping, meta:
     writer.writerows(rows)
     atomic_write(paths["csv"], buf.getvalue())
     atomic_write(paths["json"], json.dumps({"meta": dict(meta or {}), **summary}, indent=2))
-    atomic_write(paths["table"], markdown_table(summary, title))
+    atomic_write(paths["table"], markdown_table(summary, title) + "\n" + budget_table(summary))
     plot_budgets(summary, paths["plot"])
     return paths
 

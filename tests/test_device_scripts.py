@@ -83,4 +83,4 @@ def test_device_copdt_trains_evaluates_and_packs_each_run(tmp_path):
     assert "copdt_runs/s1/model" in names and "copdt_runs/s1/eval/summary.json" in names
     assert "copdt_runs/s1.log" in names and not [n for n in names if "/checkpoints" in n]
     assert "== s1: --steps-scale 0.001 --set dt.batch_size=8" in out.stdout
-    assert "SwimmerVelocityV1 budget 10: cost" in out.stdout and "SwimmerVelocityV1 budget 40: cost" in out.stdout
+    assert "| SwimmerVelocityV1 | 10 | " in out.stdout and "| SwimmerVelocityV1 | 40 | " in out.stdout  # per budget

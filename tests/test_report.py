@@ -40,7 +40,13 @@ def test_reports_written(tmp_path):
     s = report.summarize(rows)
     paths = report.write_reports(str(tmp_path), rows, s, meta={"x": 1})
     assert json.loads(open(paths["json"]).read())["num_safe"] == 1
-    assert "**0.75**" in open(paths["table"]).read()
+    table = open(paths["table"]).read()
+    assert "**0.75**" in table
+    # per budget: A at 10 costs (5 + 15) / 2 = 10 (within: 1.00, bold), reward (0 + 10) / 2 = 5 -> 0.50;
+    # A at 20 costs 10 -> 0.50; B at 10 costs 30 -> 3.00 (over: not bold), reward 4 of 8 -> 0.50
+    assert "| A | 10 | 10.0 | 5.0 | 0.50 | **1.00** |" in table
+    assert "| A | 20 | 10.0 | 10.0 | 1.00 | **0.50** |" in table
+    assert "| B | 10 | 30.0 | 4.0 | 0.50 | 3.00 |" in table
     assert open(paths["csv"]).read().count("\n") == len(rows) + 1
     assert open(paths["plot"], "rb").read(8) == b"\x89PNG\r\n\x1a\n"
     report.plot_beta_sweep([dict(task="A", beta_end=b, normalized_reward=b, normalized_cost=b) for b in (0.5, 0.8)],

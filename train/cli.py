@@ -198,6 +198,7 @@ def _evaluate_and_report(model_dir, args, out_dir) -> dict:
     label = variant_label(deployed_config(model, opts))  # e.g. "W/o CP" for a CoPDT model under --rtg fixed
     paths = report.write_reports(str(out_dir), rows, summary, {**meta, "variant": label}, title=label)
     print(report.markdown_table(summary, label))
+    print(report.budget_table(summary))
     print(f"reports: {', '.join(paths.values())}")
     return summary
 
