@@ -118,10 +118,9 @@ def deployed_config(model, opts: EvalOptions):
         return cfg
     if opts.rtg not in RTG_SOURCES:
         raise ValueError(f"rtg must be one of {RTG_SOURCES}, got {opts.rtg!r}")
-    trained = model.config.cprtg.mode
     if opts.rtg == "fixed":
         return cfg.replace(cprtg=dataclasses.replace(cfg.cprtg, mode="fixed"))
-    if trained == "fixed":
+    if model.config.cprtg.mode == "fixed":
         raise ValueError(f"rtg 'cprtg' needs a model trained with q_phi; this one was trained with cprtg.mode "
                          f"'fixed' (no q_phi): use rtg 'fixed'")
     return cfg

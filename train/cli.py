@@ -245,7 +245,7 @@ def cmd_demo(args) -> int:
 
 
 def _add_eval_args(p, episodes=20, seeds=(0, 1, 2), with_out=True):
-    from eval.evaluator import ENV_BATCHING, SETTINGS
+    from eval.evaluator import ENV_BATCHING, RTG_SOURCES, SETTINGS
 
     p.add_argument("--setting", choices=sorted(SETTINGS), default="multi-constraint-multi-budget",
                    help="the paper's evaluation setting (its budgets); default multi-constraint-multi-budget")
@@ -259,7 +259,7 @@ def _add_eval_args(p, episodes=20, seeds=(0, 1, 2), with_out=True):
                         "conservative from the first step; beta_end takes over as the budget is spent)")
     p.add_argument("--action", choices=("mean", "sample"), help="Gaussian mean (OSRL) or a sample (Algorithm 2)")
     p.add_argument("--rtg-samples", type=int, help="X, the number of q_phi samples per step")
-    p.add_argument("--rtg", choices=("cprtg", "fixed"),
+    p.add_argument("--rtg", choices=RTG_SOURCES,
                    help="RTG tokens from q_phi's beta-quantile (cprtg, CoPDT) or CDT's hand-set targets, the best "
                         "return of the data within the budget (fixed: on a CoPDT model the W/o CP ablation without "
                         "retraining); default: the model's own")
