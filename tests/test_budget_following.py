@@ -10,8 +10,6 @@ costs rise with the budget and stay near it. (Measured when written: cost return
 budgets 1 / 3 / 6, about 35 s on 2 CPU cores.)
 """
 
-import pathlib
-
 import numpy as np
 import pytest
 
@@ -76,7 +74,7 @@ def test_the_data_cover_the_budgets():
 @pytest.fixture(scope="module")
 def costs_per_budget(tmp_path_factory):
     import envs
-    from eval import evaluator
+    from eval import evaluator, report
     from train import pipeline
 
     d = tmp_path_factory.mktemp("budget")
@@ -87,7 +85,7 @@ def costs_per_budget(tmp_path_factory):
     envs.register(toy_spec(episode_length=T, name=TASK))
     rows = evaluator.evaluate(model, evaluator.EvalOptions(budgets=BUDGETS, episodes=16, seeds=(0,)),
                               report_fn=lambda s: None)
-    return {b: float(np.mean([r["cost_return"] for r in rows if r["budget"] == b])) for b in BUDGETS}
+    return {e["budget"]: e["cost_return"] for e in report.summarize(rows)["per_budget"]}
 
 
 def test_cost_rises_with_the_budget_and_stays_near_it(costs_per_budget):
