@@ -3,6 +3,7 @@ the `copdt record` line of a recipe, and the recipes of the kept runs in data/be
 
 import dataclasses
 import json
+import os
 import pathlib
 
 import jax
@@ -177,3 +178,29 @@ def test_copdt_regenerate_is_the_module(capsys):
     from train import cli
     assert cli.main(["--no-compile-cache", "regenerate", "--all", "--print-command"]) == 0
     assert capsys.readouterr().out.count("copdt record --task ") == len(rg.kept_runs_with_recipes()) == 18
+
+
+@pytest.mark.parametrize("flags, expected", [
+    ("", "--xla_gpu_deterministic_ops=true"),
+    ("--xla_force_host_platform_device_count=2", "--xla_force_host_platform_device_count=2 --xla_gpu_deterministic_ops=true"),
+    ("--xla_gpu_deterministic_ops=false --foo=1", "--xla_gpu_deterministic_ops=false --foo=1"),  # the user's choice wins
+    ("--xla_gpu_deterministic_ops=true", "--xla_gpu_deterministic_ops=true"),  # not added twice
+])
+def test_deterministic_gpu_flag_is_added_once_and_never_overrides(flags, expected):
+    from train.record import with_deterministic_gpu
+    assert with_deterministic_gpu(flags) == expected
+    assert with_deterministic_gpu(with_deterministic_gpu(flags)) == expected
+
+
+@pytest.mark.parametrize("command", ["regenerate", "record"])
+def test_recording_commands_ask_xla_for_deterministic_gpu_kernels(command, monkeypatch, capsys):
+    """Without the flag, two H200 regenerations of PointCircle1 in one call kept 809 and 807 trajectories;
+    with it both wrote the same file (docs/datasets.md). The commands set it before anything starts JAX."""
+    from train import record as rec
+    monkeypatch.setenv("XLA_FLAGS", "--xla_dump_to=/nonexistent-unused")
+    if command == "regenerate":
+        assert rg.main([str(ROOT / "data/behaviour/PointCircle1"), "--print-command"]) == 0
+    else:
+        with pytest.raises(SystemExit):  # a bad task ends it after the flag is set
+            rec.main(["--task", "NoSuchTask", "--snapshots", "x", "--out", "y"])
+    assert os.environ["XLA_FLAGS"] == "--xla_dump_to=/nonexistent-unused --xla_gpu_deterministic_ops=true"

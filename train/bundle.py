@@ -28,7 +28,7 @@ import numpy as np
 from copdt_jax import dsrl_io
 from eval.report import atomic_write
 from train.dataset_card import dataset_card
-from train.record import file_sha256, parse_floats, record
+from train.record import file_sha256, parse_floats, record, use_deterministic_gpu_kernels
 
 FLOAT16_KEYS = ("observations", "next_observations", "actions", "rewards")
 CARD_SUFFIXES = (".hdf5", ".json", ".md", ".png")
@@ -181,6 +181,7 @@ def bundle_from_snapshots(snapshot_dir: str | pathlib.Path, out_dir: str | pathl
 
 
 def main(argv=None) -> int:
+    use_deterministic_gpu_kernels()  # before JAX starts its backend
     p = argparse.ArgumentParser(prog="python -m train.bundle", description=__doc__.split("\n")[0])
     p.add_argument("files", nargs="*", help="full DSRL-format recordings")
     p.add_argument("--from-snapshots", nargs="+", default=[], metavar="DIR",

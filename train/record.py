@@ -18,7 +18,10 @@
    dataset card (`<stem>.md`, `<stem>.png`, see `train.dataset_card`).
 
 Deterministic for given snapshots and seed: episode (s, k, e) uses fold_in(seed, s, k, e) whatever the
-batching, and the filter's sampling uses numpy's PCG64 seeded with `seed`.
+batching, and the filter's sampling uses numpy's PCG64 seeded with `seed`. On a GPU that also needs XLA's
+deterministic kernels (`use_deterministic_gpu_kernels`, which the recording commands call first): without
+them XLA:GPU picks kernels by timing, and two H200 regenerations of the same four runs kept 809 / 674 /
+1,175 / 1,218 and 807 / 673 / 1,174 / 1,216 trajectories.
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ import argparse
 import dataclasses
 import hashlib
 import json
+import os
 import pathlib
 import time
 from typing import Sequence
@@ -42,6 +46,24 @@ from train.dataset_card import dataset_card, dataset_stats  # noqa: F401  (re-ex
 from train.ppo_config import (add_env_option_argument, changed_env_options, policy_env, resolve_task,
                               saute_budgets, task_spec_or_exit)
 from train.snapshots import list_snapshots, load_snapshot
+
+DETERMINISTIC_GPU_FLAG = "--xla_gpu_deterministic_ops"
+
+
+def with_deterministic_gpu(xla_flags: str) -> str:
+    """XLA_FLAGS with `--xla_gpu_deterministic_ops=true` added (deterministic kernels and no timing-based
+    autotuning on XLA:GPU; no effect on the CPU), unless the flags already set it either way."""
+    if any(f.split("=")[0] == DETERMINISTIC_GPU_FLAG for f in xla_flags.split()):
+        return xla_flags
+    return f"{xla_flags} {DETERMINISTIC_GPU_FLAG}=true".strip()
+
+
+def use_deterministic_gpu_kernels() -> None:
+    """Sets XLA_FLAGS (`with_deterministic_gpu`) for this process, so that a recording is the same file on
+    every run on one kind of GPU. Takes effect only if JAX has not initialised its backend yet: the
+    recording commands call it first."""
+    os.environ["XLA_FLAGS"] = with_deterministic_gpu(os.environ.get("XLA_FLAGS", ""))
+
 
 _STEP_KEYS = ("observations", "next_observations", "actions", "rewards", "costs", "terminals", "timeouts")
 
@@ -451,6 +473,7 @@ def parse_floats(s: str) -> tuple[float, ...]:
 
 def main(argv=None) -> int:
     """CLI: `python -m train.record --task HopperVelocityV1 --snapshots runs/behaviour/hopper --out data/`."""
+    use_deterministic_gpu_kernels()
     p = argparse.ArgumentParser(
         prog="python -m train.record",
         description="Roll out behaviour-agent snapshots, grid-filter the trajectories in (cost return, reward "

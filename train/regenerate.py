@@ -231,6 +231,9 @@ def kept_runs_with_recipes(root=KEPT_RUNS) -> list[pathlib.Path]:
 
 
 def main(argv=None) -> int:
+    from train.record import use_deterministic_gpu_kernels
+
+    use_deterministic_gpu_kernels()  # before JAX starts its backend
     p = argparse.ArgumentParser(
         prog="copdt regenerate",
         description="Re-record the datasets of kept behaviour runs from their recording recipes "

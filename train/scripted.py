@@ -67,7 +67,7 @@ import numpy as np
 from copdt_jax import dsrl_io
 from eval.report import atomic_write
 from train.bundle import remove_stale_files, round_to_float16, select_trajectories
-from train.record import _STEP_KEYS, dsrl_env_id, grid_filter, make_recording_episode_fn
+from train.record import _STEP_KEYS, dsrl_env_id, grid_filter, make_recording_episode_fn, use_deterministic_gpu_kernels
 
 Params = Mapping[str, jax.Array]
 
@@ -423,6 +423,7 @@ def record_scripted(task, out_dir, n_episodes: int | None = None, seed: int = 0,
 
 
 def main(argv=None) -> int:
+    use_deterministic_gpu_kernels()  # before JAX starts its backend
     p = argparse.ArgumentParser(
         prog="python -m train.scripted",
         description="Record DSRL-format demo datasets from scripted behaviour policies that sweep the reward-cost "
