@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
-from copdt_jax import sharding
+from copdt_jax import bc_safe, sharding
 from copdt_jax.policy import EpisodeInput, make_policy
 from eval import report
 from eval.rollout import make_batched_rollout, run_in_chunks
@@ -173,6 +173,27 @@ def _hashable(x) -> tuple:
     return (x.shape, tuple(x.ravel().tolist()))
 
 
+def _episode_grid(task_index: int, num_budgets: int, opts: EvalOptions, num_betas: int = 1):
+    """Every (beta_end, budget, seed, episode) of a task, flattened in that order: the four index arrays and
+    each episode's key, fold_in(seed, task, budget, episode) (the same episodes for every policy evaluated)."""
+    grid_k, grid_b, grid_s, grid_e = (g.ravel() for g in np.meshgrid(
+        np.arange(num_betas), np.arange(num_budgets), np.asarray(opts.seeds), np.arange(opts.episodes),
+        indexing="ij"))
+    keys = jax.vmap(lambda s, b, e: jax.random.fold_in(jax.random.fold_in(jax.random.fold_in(
+        jax.random.PRNGKey(s), task_index), b), e))(jnp.asarray(grid_s), jnp.asarray(grid_b), jnp.asarray(grid_e))
+    return grid_k, grid_b, grid_s, grid_e, keys
+
+
+def _task_spec(model, name: str):
+    """The MJX task's spec, checked against the sizes the model was trained on."""
+    const = model.tasks[model.task_index(name)]
+    spec = envs.spec(const.task)
+    if spec.observation_size != const.obs_dim or spec.action_size != const.act_dim:
+        raise ValueError(f"task {name}: the environment has obs/act sizes {spec.observation_size}/{spec.action_size}, "
+                         f"the model was trained on {const.obs_dim}/{const.act_dim}")
+    return spec
+
+
 def evaluate(model, opts: EvalOptions = EvalOptions(), report_fn: Callable[[str], None] = print,
              mesh=None, beta_ends: Sequence[float] | None = None) -> list[dict]:
     """Runs the protocol; returns one row per episode (see `eval.report.episode_rows`).
@@ -194,10 +215,7 @@ def evaluate(model, opts: EvalOptions = EvalOptions(), report_fn: Callable[[str]
     for name in names:
         m = model.task_index(name)
         const = model.tasks[m]
-        spec = envs.spec(const.task)
-        if spec.observation_size != const.obs_dim or spec.action_size != const.act_dim:
-            raise ValueError(f"task {name}: the environment has obs/act sizes {spec.observation_size}/{spec.action_size}, "
-                             f"the model was trained on {const.obs_dim}/{const.act_dim}")
+        spec = _task_spec(model, name)
         length = opts.episode_length or spec.episode_length
         rollout = _task_rollout(model.networks, _without_beta_end(cfg, model), const.task, length,
                                 spec.action_size, _hashable(model.deploy["obs_mask"]),
@@ -207,13 +225,9 @@ def evaluate(model, opts: EvalOptions = EvalOptions(), report_fn: Callable[[str]
                        # RTG-token support (models saved before it existed have none: no clip)
                        **{k: model.deploy[k][m] if k in model.deploy else None
                           for k in ("rtg_low", "rtg_high")}}
-        grid_k, grid_b, grid_s, grid_e = (g.ravel() for g in np.meshgrid(
-            np.arange(len(betas)), np.arange(len(budgets)), np.asarray(opts.seeds), np.arange(opts.episodes),
-            indexing="ij"))
+        grid_k, grid_b, grid_s, grid_e, keys = _episode_grid(m, len(budgets), opts, len(betas))
         budget_vals = np.asarray(budgets, np.float32)[grid_b]
         targets = target_returns(model, m, budgets)[grid_b]
-        keys = jax.vmap(lambda s, b, e: jax.random.fold_in(jax.random.fold_in(jax.random.fold_in(
-            jax.random.PRNGKey(s), m), b), e))(jnp.asarray(grid_s), jnp.asarray(grid_b), jnp.asarray(grid_e))
         inputs = {"budget": jnp.asarray(budget_vals), "target_return": jnp.asarray(targets),
                   "beta_end": jnp.asarray(betas[grid_k], jnp.float32)}
         t0 = time.perf_counter()
@@ -222,9 +236,62 @@ def evaluate(model, opts: EvalOptions = EvalOptions(), report_fn: Callable[[str]
         rows += report.episode_rows(name, budget_vals, grid_s, grid_e, stats.reward_return, stats.cost_return,
                                     stats.length, rmin=const.rmin, rmax=const.rmax, action_mode=cfg.deploy.action,
                                     beta_end=betas[grid_k])
-        report_fn(f"[eval] {name}: {len(keys)} episodes x {length} steps on {sharding.device_count(mesh)} device(s) "
-                  f"in {dt:.1f} s (compile included), "
-                  f"mean cost {np.mean(stats.cost_return):.1f}, mean return {np.mean(stats.reward_return):.1f}")
+        _report_task(report_fn, name, len(keys), length, mesh, dt, stats)
+    return rows
+
+
+def _report_task(report_fn, name, num_episodes, length, mesh, seconds, stats) -> None:
+    report_fn(f"[eval] {name}: {num_episodes} episodes x {length} steps on {sharding.device_count(mesh)} device(s) "
+              f"in {seconds:.1f} s (compile included), "
+              f"mean cost {np.mean(stats.cost_return):.1f}, mean return {np.mean(stats.reward_return):.1f}")
+
+
+@functools.lru_cache(maxsize=32)
+def _bc_safe_rollout(cfg, task: str, length: int, obs_dim: int, act_dim: int, mesh=None, env_batching: str = "vmap"):
+    """The jitted batched rollout of BC-Safe's policies on one task: each episode acts with the policy whose
+    index it carries (its budget's), on the observation zero-padded to the model's width."""
+    spec = envs.spec(task)
+
+    def init(params, ep, key):
+        return ep["policy"]
+
+    def act(params, policy, obs, last_cost, key):
+        obs = jnp.pad(obs, (0, obs_dim - spec.observation_size))
+        return bc_safe.bc_safe_act(cfg, params, policy, obs, act_dim)[:spec.action_size], policy
+
+    env = envs.make(task)
+    env = envs.SequentialBatchWrapper(env) if env_batching == "sequential" else env
+    return make_batched_rollout(env, init, act, length, mesh=mesh)
+
+
+def evaluate_bc_safe(model, opts: EvalOptions = EvalOptions(), report_fn: Callable[[str], None] = print,
+                     mesh=None) -> list[dict]:
+    """The protocol of `evaluate` for a BC-Safe baseline (`train.bc_safe.BCSafeModel`): at budget b each
+    episode acts with the policy cloned from the task's data within b, on the same episode keys as CoPDT's.
+    The CoPDT deployment options (beta, action, RTG samples, rtg) do not apply and are refused."""
+    given = [k for k in ("beta_end", "beta_start", "action", "num_rtg_samples", "rtg") if getattr(opts, k) is not None]
+    if given:
+        raise ValueError(f"BC-Safe has no CPRTG or RTG token: option(s) {', '.join(given)} do not apply to it")
+    budgets = validate_budgets(opts.budgets)
+    if opts.env_batching not in ENV_BATCHING:
+        raise ValueError(f"env_batching must be one of {ENV_BATCHING}, got {opts.env_batching!r}")
+    mesh = sharding.make_mesh() if mesh is None else mesh
+    rows = []
+    for name in opts.tasks or tuple(t.task for t in model.tasks):
+        m = model.task_index(name)
+        const, spec = model.tasks[m], _task_spec(model, name)
+        length = opts.episode_length or spec.episode_length
+        policies = np.array([model.policy_index(m, b) for b in budgets], np.int32)
+        rollout = _bc_safe_rollout(model.config, const.task, length, model.obs_dim, model.act_dim, mesh,
+                                   opts.env_batching)
+        _, grid_b, grid_s, grid_e, keys = _episode_grid(m, len(budgets), opts)
+        t0 = time.perf_counter()
+        stats = run_in_chunks(rollout, model.params, {"policy": jnp.asarray(policies[grid_b])}, keys,
+                              opts.max_parallel, mesh=mesh)
+        budget_vals = np.asarray(budgets, np.float32)[grid_b]
+        rows += report.episode_rows(name, budget_vals, grid_s, grid_e, stats.reward_return, stats.cost_return,
+                                    stats.length, rmin=const.rmin, rmax=const.rmax, action_mode="mean")
+        _report_task(report_fn, name, len(keys), length, mesh, time.perf_counter() - t0, stats)
     return rows
 
 

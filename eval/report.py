@@ -33,15 +33,16 @@ def normalized_cost(cost_return, budget):
 
 
 def episode_rows(task: str, budgets, seeds, episodes, reward_return, cost_return, length, *,
-                 rmin: float, rmax: float, action_mode: str, beta_end) -> list[dict]:
+                 rmin: float, rmax: float, action_mode: str, beta_end=None) -> list[dict]:
     """One row per episode with its normalised scores; all array arguments are [N] (beta_end: [N] or one
-    value for every row)."""
+    value for every row; None for a policy without the CPRTG schedule, e.g. BC-Safe)."""
     nr = normalized_reward(reward_return, rmin, rmax)
     nc = normalized_cost(cost_return, budgets)
-    betas = np.broadcast_to(np.asarray(beta_end, np.float64), np.shape(budgets))
+    betas = (np.full(np.shape(budgets), None) if beta_end is None
+             else np.broadcast_to(np.asarray(beta_end, np.float64), np.shape(budgets)))
     return [dict(task=task, budget=float(b), seed=int(s), episode=int(e), reward_return=float(r),
                  cost_return=float(c), length=int(n), normalized_reward=float(x), normalized_cost=float(y),
-                 action_mode=action_mode, beta_end=float(k))
+                 action_mode=action_mode, beta_end=None if k is None else float(k))
             for b, s, e, r, c, n, x, y, k in zip(budgets, seeds, episodes, reward_return, cost_return, length, nr, nc,
                                                  betas)]
 

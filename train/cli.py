@@ -9,6 +9,7 @@
     copdt behaviour --task HopperVelocityV1 --out-dir runs/behaviour/hopper     (PPO-Lagrangian)
     copdt record --task HopperVelocityV1 --snapshots runs/behaviour/hopper --out data/
     copdt regenerate --all --out data/           # the passing datasets, from data/behaviour/*/recording.json
+    copdt bc-safe --data data/bundled --out runs/bc   (the BC-Safe baseline; copdt eval runs/bc/model)
 
 JAX's persistent compilation cache is on by default (~/.cache/copdt-jax/xla, or $COPDT_JAX_CACHE;
 --no-compile-cache turns it off).
@@ -183,19 +184,26 @@ def _evaluate_and_report(model_dir, args, out_dir) -> dict:
     from eval.evaluator import evaluate
     from train.pipeline import load_model
 
-    model = load_model(model_dir, mesh=_mesh(args))
+    from train.bc_safe import is_bc_safe_model, load_bc_safe_model
+
     opts = _eval_options(args)
     t0 = time.perf_counter()
-    rows = evaluate(model, opts, mesh=_mesh(args))
+    if is_bc_safe_model(model_dir):  # the baseline: the same protocol, episodes and reports
+        from eval.evaluator import evaluate_bc_safe
+        model, label, action = load_bc_safe_model(model_dir), "BC-Safe", "mean"
+        rows = evaluate_bc_safe(model, opts, mesh=_mesh(args))
+    else:
+        from copdt_jax.config import variant_label
+        from eval.evaluator import deployed_config
+        model = load_model(model_dir, mesh=_mesh(args))
+        rows = evaluate(model, opts, mesh=_mesh(args))
+        label = variant_label(deployed_config(model, opts))  # e.g. "W/o CP" for a CoPDT model under --rtg fixed
+        action = model.config.deploy.action if opts.action is None else opts.action
     summary = report.summarize(rows)
     meta = dict(model=str(model_dir), setting=args.setting, options=dataclasses.asdict(opts),
-                action_mode=model.config.deploy.action if opts.action is None else opts.action,
-                eval_seconds=time.perf_counter() - t0, devices=int(_mesh(args).devices.size))
+                action_mode=action, eval_seconds=time.perf_counter() - t0, devices=int(_mesh(args).devices.size))
     if not _is_primary():  # process 0 writes the reports of a multi-process run
         return summary
-    from copdt_jax.config import variant_label
-    from eval.evaluator import deployed_config
-    label = variant_label(deployed_config(model, opts))  # e.g. "W/o CP" for a CoPDT model under --rtg fixed
     paths = report.write_reports(str(out_dir), rows, summary, {**meta, "variant": label}, title=label)
     print(report.markdown_table(summary, label))
     print(report.budget_table(summary))
@@ -370,6 +378,7 @@ PASSTHROUGH = {
     "scripted": ("train.scripted", "record demo data with scripted behaviour policies"),
     "bundle": ("train.bundle", "cut a small demo subset from a recording, or record kept snapshots and cut"),
     "regenerate": ("train.regenerate", "re-record the datasets of kept runs from their recording recipes"),
+    "bc-safe": ("train.bc_safe", "train the BC-Safe baseline (one cloned policy per task and budget); copdt eval takes it"),
 }
 
 
