@@ -5,7 +5,9 @@
 #     bash benchmarks/device_copdt.sh "m30k=--set dt.embed_dim=128 --set dt.batch_size=256 --set dt.steps=30000" \
 #       "quick5=--steps-scale 5"
 # Each item is NAME=TRAIN_ARGS: a run name (letters, digits, '_', '.', '-'; each once) and its `copdt train`
-# options (a word list, after `--data DATA --out RUN --no-progress`). Every item is checked before anything
+# options (a word list, after `--data DATA --out RUN --no-progress`); TRAIN_ARGS starting with "bc-safe" train
+# the BC-Safe baseline instead (`copdt bc-safe --data DATA --out RUN` and the rest, e.g. "bc=bc-safe --steps
+# 100000"), evaluated the same way. Every item is checked before anything
 # starts. All items train at once, with XLA_PYTHON_CLIENT_PREALLOCATE=false (with JAX's default, 75% of the
 # card's memory a process, the third of three processes failed with "Failed to initialize BLASLT support");
 # each run is evaluated (`copdt eval RUN/model EVAL_ARGS`, budgets 10/20/40/80 by default) as soon as its
@@ -72,7 +74,11 @@ for item in "$@"; do
   rm -rf "${run:?}"
   # shellcheck disable=SC2086  # DATA, args and EVAL_ARGS are word lists
   ( t0=$(date +%s)
-    timeout "$TRAIN_LIMIT" $PY -m train.cli train --data $DATA --out "$run" $args --no-progress
+    if [[ $args == bc-safe* ]]; then  # the BC-Safe baseline: `copdt bc-safe` with the rest of the item
+      timeout "$TRAIN_LIMIT" $PY -m train.cli bc-safe --data $DATA --out "$run" ${args#bc-safe}
+    else
+      timeout "$TRAIN_LIMIT" $PY -m train.cli train --data $DATA --out "$run" $args --no-progress
+    fi
     echo "[$name] training exit status $? after $(( $(date +%s) - t0 )) s"
     [[ -d $run/model ]] && $PY -m train.cli eval "$run/model" ${EVAL_ARGS:---episodes 20 --seeds 0 1 2} --out "$run/eval"
     echo "[$name] done after $(( $(date +%s) - t0 )) s" ) > "$RUNS/$name.log" 2>&1 &
@@ -84,6 +90,6 @@ echo "total wall $(( $(date +%s) - start )) s"
 for item in "$@"; do
   name=${item%%=*}
   echo "== $name: ${item#*=}"
-  grep -h "^\[codecs\]\|^\[prompt\]\|^\[policy\]\|exit status\|done after\|rror" "$RUNS/$name.log" | tail -n 8
+  grep -h "^\[codecs\]\|^\[prompt\]\|^\[policy\]\|^\[bc-safe\]\|exit status\|done after\|rror" "$RUNS/$name.log" | tail -n 8
   [[ -f $RUNS/$name/eval/table.md ]] && cat "$RUNS/$name/eval/table.md"
 done

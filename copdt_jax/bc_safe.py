@@ -47,6 +47,8 @@ class BCSafeConfig:
             raise ValueError(f"BC-Safe budgets must be positive numbers, got {self.budgets}")
         if len(set(self.budgets)) != len(self.budgets):
             raise ValueError(f"BC-Safe budgets must differ, got {self.budgets}")
+        if not self.hidden or any(h <= 0 for h in self.hidden):
+            raise ValueError(f"BC-Safe hidden layer sizes must be positive, got {self.hidden}")
         for name in ("steps", "batch_size", "updates_per_call"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"BC-Safe {name} must be positive, got {getattr(self, name)}")

@@ -15,6 +15,17 @@ jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 import pytest  # noqa: E402
 
 
+@pytest.fixture(autouse=True)
+def _unchanged_xla_flags(monkeypatch):
+    """The recording commands add a flag to XLA_FLAGS (train.record.use_deterministic_gpu_kernels), and JAX's
+    compilation-cache key includes XLA_FLAGS: a test that runs one in-process must not leave the flags changed,
+    or every later compilation of its worker misses the entries the other worker wrote."""
+    flags = os.environ.get("XLA_FLAGS")
+    monkeypatch.setenv("XLA_FLAGS", flags or "")  # records the value (or its absence) to restore afterwards
+    if flags is None:
+        monkeypatch.delenv("XLA_FLAGS")
+
+
 def pytest_addoption(parser):
     parser.addoption("--slow", action="store_true", default=False,
                      help="also run the tests marked slow (every task compiled, long reference comparisons)")

@@ -75,6 +75,8 @@ def test_config_refuses_bad_budgets_and_sizes():
         bc_safe.BCSafeConfig(budgets=(10.0, -1.0))
     with pytest.raises(ValueError, match="budgets must differ"):
         bc_safe.BCSafeConfig(budgets=(10.0, 10.0))
+    with pytest.raises(ValueError, match="hidden layer sizes must be positive"):
+        bc_safe.BCSafeConfig(hidden=(256, 0))
     with pytest.raises(ValueError, match="batch_size must be positive"):
         bc_safe.BCSafeConfig(batch_size=0)
 
