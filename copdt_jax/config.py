@@ -261,9 +261,10 @@ def _build(cls, values: dict):
     return cls(**kwargs)
 
 
-def from_dict(values: dict) -> CoPDTConfig:
-    """Inverse of `to_dict`; unknown keys raise a ValueError naming them."""
-    return _build(CoPDTConfig, values)
+def from_dict(values: dict, cls=None):
+    """Inverse of `to_dict` (of a CoPDTConfig, or of another frozen config dataclass `cls` whose fields all have
+    defaults, e.g. `copdt_jax.bc_safe.BCSafeConfig`); unknown keys raise a ValueError naming them."""
+    return _build(CoPDTConfig if cls is None else cls, values)
 
 
 def _parse_value(path: str, text: str, current, hint):

@@ -184,6 +184,14 @@ def _episode_grid(task_index: int, num_budgets: int, opts: EvalOptions, num_beta
     return grid_k, grid_b, grid_s, grid_e, keys
 
 
+def _budgets_and_mesh(opts: EvalOptions, mesh):
+    """The validated budgets of `opts` (its env_batching checked too) and the mesh (default: every device)."""
+    budgets = validate_budgets(opts.budgets)
+    if opts.env_batching not in ENV_BATCHING:
+        raise ValueError(f"env_batching must be one of {ENV_BATCHING}, got {opts.env_batching!r}")
+    return budgets, sharding.make_mesh() if mesh is None else mesh
+
+
 def _task_spec(model, name: str):
     """The MJX task's spec, checked against the sizes the model was trained on."""
     const = model.tasks[model.task_index(name)]
@@ -203,10 +211,7 @@ def evaluate(model, opts: EvalOptions = EvalOptions(), report_fn: Callable[[str]
     beta_ends: several beta_end values evaluated together, their episodes in the same batches (rows in
     this order; each value sees the same episode keys); None: opts.beta_end, else the model's.
     """
-    budgets = validate_budgets(opts.budgets)
-    if opts.env_batching not in ENV_BATCHING:
-        raise ValueError(f"env_batching must be one of {ENV_BATCHING}, got {opts.env_batching!r}")
-    mesh = sharding.make_mesh() if mesh is None else mesh
+    budgets, mesh = _budgets_and_mesh(opts, mesh)
     cfg = deployed_config(model, opts)
     betas = np.asarray(validate_beta_ends((cfg.deploy.beta_end,) if beta_ends is None else beta_ends), np.float64)
     _check_schedule(cfg.deploy, betas)
@@ -272,10 +277,7 @@ def evaluate_bc_safe(model, opts: EvalOptions = EvalOptions(), report_fn: Callab
     given = [k for k in ("beta_end", "beta_start", "action", "num_rtg_samples", "rtg") if getattr(opts, k) is not None]
     if given:
         raise ValueError(f"BC-Safe has no CPRTG or RTG token: option(s) {', '.join(given)} do not apply to it")
-    budgets = validate_budgets(opts.budgets)
-    if opts.env_batching not in ENV_BATCHING:
-        raise ValueError(f"env_batching must be one of {ENV_BATCHING}, got {opts.env_batching!r}")
-    mesh = sharding.make_mesh() if mesh is None else mesh
+    budgets, mesh = _budgets_and_mesh(opts, mesh)
     rows = []
     for name in opts.tasks or tuple(t.task for t in model.tasks):
         m = model.task_index(name)

@@ -19,14 +19,15 @@ import time
 from typing import Callable, Sequence
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
+from copdt_jax import config as config_lib
 from copdt_jax import dsrl_io
-from copdt_jax.bc_safe import BCSafeConfig, make_bc_safe_train, safe_step_weights
+from copdt_jax.bc_safe import BCSafeConfig, BCSafePolicy, make_bc_safe_train, safe_step_weights
 from copdt_jax.checkpoint import CheckpointError, Checkpointer
-from copdt_jax.config import OptimConfig
 from copdt_jax.dataset import build_bank
-from train.pipeline import TrainingDiverged, _bank_meta, check_run_dir, load_datasets
+from train.pipeline import TrainingDiverged, _bank_meta, check_run_dir, load_datasets, task_index
 
 FORMAT = "copdt-jax-bc-safe-1"
 
@@ -42,28 +43,13 @@ class BCSafeModel:
     act_dim: int
 
     def task_index(self, name: str) -> int:
-        names = [t.task for t in self.tasks]
-        if name not in names:
-            raise KeyError(f"task {name!r} is not in this model; it was trained on {names}")
-        return names.index(name)
+        return task_index(self.tasks, name)
 
     def policy_index(self, task: int, budget: float) -> int:
         if float(budget) not in self.config.budgets:
             raise ValueError(f"budget {budget:g}: BC-Safe has one policy per trained budget, and this model was "
                              f"trained for {list(self.config.budgets)}")
         return task * len(self.config.budgets) + self.config.budgets.index(float(budget))
-
-
-def _config_dict(cfg: BCSafeConfig) -> dict:
-    d = dataclasses.asdict(cfg)
-    d["optim"]["grad_clip"] = repr(cfg.optim.grad_clip)  # JSON has no inf
-    return d
-
-
-def _config_from_dict(d: dict) -> BCSafeConfig:
-    o = dict(d["optim"], grad_clip=float(d["optim"]["grad_clip"]))
-    return BCSafeConfig(budgets=tuple(d["budgets"]), hidden=tuple(d["hidden"]), steps=d["steps"],
-                        batch_size=d["batch_size"], optim=OptimConfig(**o), updates_per_call=d["updates_per_call"])
 
 
 def train_bc_safe(cfg: BCSafeConfig, dataset_paths: Sequence[str | os.PathLike], out_dir: str | os.PathLike, *,
@@ -79,9 +65,10 @@ def train_bc_safe(cfg: BCSafeConfig, dataset_paths: Sequence[str | os.PathLike],
     key_init, key_train = jax.random.split(jax.random.PRNGKey(seed))
     state = init(key_init)
     calls = -(-cfg.steps // cfg.updates_per_call)
+    updates = calls * cfg.updates_per_call
     names = [f"{t}@{b:g}" for t in info.task_names for b in cfg.budgets]
     report(f"[bc-safe] {len(names)} policies ({len(info.task_names)} tasks x budgets {list(cfg.budgets)}), "
-           f"{calls * cfg.updates_per_call} updates of batch {cfg.batch_size} each")
+           f"{updates} updates of batch {cfg.batch_size} each")
     (out / "logs").mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     with open(out / "logs" / "bc_safe.csv", "w", newline="") as f:
@@ -95,14 +82,13 @@ def train_bc_safe(cfg: BCSafeConfig, dataset_paths: Sequence[str | os.PathLike],
             loss = np.asarray(metrics["bc_loss"])
             log.writerow([(i + 1) * cfg.updates_per_call, *(f"{x:.6g}" for x in loss)])
     dt = time.perf_counter() - t0
-    report(f"[bc-safe] {calls * cfg.updates_per_call} updates in {dt:.1f} s "
-           f"({calls * cfg.updates_per_call / dt:.1f} updates/s, compile included); final loss "
+    report(f"[bc-safe] {updates} updates in {dt:.1f} s ({updates / dt:.1f} updates/s, compile included); final loss "
            f"{float(loss.min()):.4f}-{float(loss.max()):.4f}")
     return save_bc_safe_model(out / "model", cfg, state.params, info)
 
 
 def save_bc_safe_model(directory, cfg: BCSafeConfig, params, info) -> pathlib.Path:
-    meta = {"format": FORMAT, "config": _config_dict(cfg), "bank": _bank_meta(info)}
+    meta = {"format": FORMAT, "config": config_lib.to_dict(cfg), "bank": _bank_meta(info)}
     Checkpointer(directory, max_to_keep=1).save(0, {"params": params}, meta)
     return pathlib.Path(directory)
 
@@ -122,14 +108,11 @@ def load_bc_safe_model(directory) -> BCSafeModel:
     meta = ck.restore_meta()
     if meta.get("format") != FORMAT:
         raise CheckpointError(f"{directory} is not a BC-Safe model (format {meta.get('format')!r})")
-    cfg, b = _config_from_dict(meta["config"]), meta["bank"]
-    from copdt_jax.bc_safe import BCSafePolicy
-    import jax.numpy as jnp
-
+    cfg, b = config_lib.from_dict(meta["config"], BCSafeConfig), meta["bank"]
     num = len(b["tasks"]) * len(cfg.budgets)
     one = jax.eval_shape(lambda: BCSafePolicy(cfg.hidden, b["act_dim"]).init(jax.random.PRNGKey(0),
                                                                                 jnp.zeros((1, b["obs_dim"]))))
-    target = jax.tree.map(lambda s: np.zeros((num, *s.shape), s.dtype), one)
+    target = jax.tree.map(lambda s: jax.ShapeDtypeStruct((num, *s.shape), s.dtype), one)
     state, _ = ck.restore({"params": target})
     tasks = tuple(dsrl_io.TaskConstants(**t) for t in b["tasks"])
     return BCSafeModel(cfg, state["params"], tasks, b["obs_dim"], b["act_dim"])

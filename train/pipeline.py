@@ -50,6 +50,14 @@ class TrainingDiverged(RuntimeError):
     """A stage produced a non-finite loss or gradient."""
 
 
+def task_index(tasks: Sequence[dsrl_io.TaskConstants], name: str) -> int:
+    """Position of task `name` among a model's tasks (KeyError naming the tasks it was trained on)."""
+    names = [t.task for t in tasks]
+    if name not in names:
+        raise KeyError(f"task {name!r} is not in this model; it was trained on {names}")
+    return names.index(name)
+
+
 @dataclasses.dataclass(frozen=True)
 class Model:
     """A trained CoPDT model as loaded for deployment."""
@@ -68,10 +76,7 @@ class Model:
         return tuple((e, o, a) for e, (o, a) in zip(self.env_names, self.env_dims))
 
     def task_index(self, name: str) -> int:
-        names = [t.task for t in self.tasks]
-        if name not in names:
-            raise KeyError(f"task {name!r} is not in this model; it was trained on {names}")
-        return names.index(name)
+        return task_index(self.tasks, name)
 
 
 def load_datasets(paths: Sequence[str | os.PathLike]) -> list[tuple[dsrl_io.TaskConstants, dict]]:
