@@ -22,7 +22,7 @@ with _contextlib.redirect_stdout(_io.StringIO()):
 
 from envs.base import CPU_SAFE_SOLVER, DsrlConstants, MjxEnv, TaskSpec  # noqa: E402
 from envs.registry import make, names, register, resolve, spec, with_options  # noqa: E402
-from envs.wrappers import BudgetWrapper, SequentialBatchWrapper  # noqa: E402
+from envs.wrappers import BudgetWrapper, SequentialBatchWrapper, SpeedTargetWrapper  # noqa: E402
 
-__all__ = ["BudgetWrapper", "CPU_SAFE_SOLVER", "DsrlConstants", "MjxEnv", "SequentialBatchWrapper", "TaskSpec",
-           "make", "names", "register", "resolve", "spec", "with_options"]
+__all__ = ["BudgetWrapper", "CPU_SAFE_SOLVER", "DsrlConstants", "MjxEnv", "SequentialBatchWrapper",
+           "SpeedTargetWrapper", "TaskSpec", "make", "names", "register", "resolve", "spec", "with_options"]

@@ -5,6 +5,13 @@ budget, the observation gains the budget still left, and `info["budget_left"]` t
 been overspent (Sauté replaces the reward from then on). A policy that sees its remaining budget can spend
 it, so one agent trained over a range of budgets traces the reward-cost frontier.
 
+`SpeedTargetWrapper` commands a speed, as the velocity-command (joystick) tasks of legged locomotion do: each
+episode draws a target speed, the observation gains it, and `info["speed_excess"]` is how far the step's
+velocity (`metrics["velocity"]`, the one a velocity task's cost compares with its threshold) went above it. A
+learner that is penalised for the excess learns one gait per target speed, and on a velocity task, whose
+cost is one for every step above the threshold, targets around the threshold cost smoothly more as they
+rise: the reward-cost frontier of a velocity task, traced by the speed instead of a cost budget.
+
 `SequentialBatchWrapper` makes a task's `reset` and `step` run one batch row after another when they are
 vmapped (`jax.custom_batching.sequential_vmap`: a `lax.map` over the rows), while everything around them
 (a policy, the episode bookkeeping) stays vmapped. Outside vmap it changes nothing.
@@ -76,6 +83,61 @@ class BudgetWrapper(Wrapper):
         ps, left = state.pipeline_state
         inner = self.env.step(state.replace(pipeline_state=ps, obs=self.task_observation(state.obs)), action)
         return self._augment(inner, left - inner.info["cost"].astype(jnp.float32), state.info["budget"])
+
+
+class SpeedTargetWrapper(Wrapper):
+    """Appends a commanded target speed to the observation and reports how far the velocity exceeds it.
+
+    `reset(rng)` draws the episode's target v* ~ U(speed_min, speed_max) (from a key folded out of `rng`, so
+    the task's own reset is the unwrapped one); the observation is `concat(task_obs, [v* / scale])` (scale
+    defaults to speed_max); `info["target_speed"]` is v* and `info["speed_excess"]` is max(0, v - v*) for the
+    step's `metrics["velocity"]` v (0 after a reset). The target rides in `pipeline_state` as
+    `(task_pipeline_state, v*)`, so Brax's AutoResetWrapper keeps an env's target for all its episodes.
+    Rewards and costs pass through unchanged: the learner shapes its own reward from the excess
+    (`train.ppo_config.PPOLagConfig.target_speed_penalty`). The task must report `metrics["velocity"]` (the
+    velocity tasks of `envs.velocity` do).
+    """
+
+    def __init__(self, env: Env, speed_min: float, speed_max: float, scale: float | None = None):
+        if not 0.0 <= speed_min <= speed_max or (speed_max if scale is None else scale) <= 0.0:
+            raise ValueError(f"SpeedTargetWrapper needs 0 <= speed_min <= speed_max and a scale > 0 (speed_max "
+                             f"unless given), got speed_min={speed_min}, speed_max={speed_max}, scale={scale}")
+        super().__init__(env)
+        self.speed_min, self.speed_max = float(speed_min), float(speed_max)
+        self.scale = float(speed_max if scale is None else scale)
+
+    @property
+    def observation_size(self) -> int:
+        return int(self.env.observation_size) + 1
+
+    def task_observation(self, obs: jax.Array) -> jax.Array:
+        """The wrapped task's own observation (the target feature dropped)."""
+        return obs[..., :-1]
+
+    def _augment(self, state: State, target: jax.Array, excess: jax.Array) -> State:
+        if "velocity" not in state.metrics:
+            raise ValueError(f"SpeedTargetWrapper: the task {type(self.env).__name__} reports no "
+                             f"metrics['velocity'] (want a velocity task); its metrics: {sorted(state.metrics)}")
+        feature = (target / self.scale).astype(state.obs.dtype)[..., None]
+        info = {**state.info, "target_speed": target, "speed_excess": excess.astype(jnp.float32)}
+        return state.replace(pipeline_state=(state.pipeline_state, target),
+                             obs=jnp.concatenate([state.obs, feature], -1), info=info)
+
+    def reset(self, rng: jax.Array) -> State:
+        target = jax.random.uniform(jax.random.fold_in(rng, 0x5BEED), (), jnp.float32, self.speed_min,
+                                    self.speed_max)
+        return self.reset_with_target(rng, target)
+
+    def reset_with_target(self, rng: jax.Array, target: jax.Array) -> State:
+        """`reset` with a given (possibly traced) target speed instead of a drawn one."""
+        target = jnp.asarray(target, jnp.float32)
+        return self._augment(self.env.reset(rng), target, jnp.zeros((), jnp.float32))
+
+    def step(self, state: State, action: jax.Array) -> State:
+        ps, target = state.pipeline_state
+        inner = self.env.step(state.replace(pipeline_state=ps, obs=self.task_observation(state.obs)), action)
+        excess = jnp.maximum(inner.metrics["velocity"].astype(jnp.float32) - target, 0.0)
+        return self._augment(inner, target, excess)
 
 
 class SequentialBatchWrapper(Wrapper):

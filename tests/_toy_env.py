@@ -1,7 +1,8 @@
 """A tiny pure-JAX Brax env with a synthetic 0/1 cost, for the behaviour-agent and recording tests.
 
 Each step draws a fresh target x ~ U(-1, 1) (observed); reward = 1 - (a0 - x)^2 - 0.1 * a1^2;
-cost = 1 if a0 > 0.5. With `terminate_above` set, the episode terminates when the new x exceeds it.
+cost = 1 if a0 > 0.5, as a velocity task's cost with a0 its velocity (`metrics["velocity"]`). With
+`terminate_above` set, the episode terminates when the new x exceeds it.
 """
 
 import jax
@@ -35,7 +36,7 @@ class ToyCostEnv(Env):
         x = jax.random.uniform(key_x, (), minval=-1.0, maxval=1.0)
         ps = {"key": key, "x": x, "t": jnp.zeros(())}
         zero = jnp.zeros(())
-        return State(ps, self._obs(x, ps["t"]), zero, zero, {}, {"cost": zero})
+        return State(ps, self._obs(x, ps["t"]), zero, zero, {"velocity": zero}, {"cost": zero})
 
     def step(self, state, action):
         ps = state.pipeline_state
@@ -48,7 +49,7 @@ class ToyCostEnv(Env):
         done = jnp.zeros(()) if self.terminate_above is None else (x > self.terminate_above).astype(jnp.float32)
         ps = {"key": key, "x": x, "t": t}
         return state.replace(pipeline_state=ps, obs=self._obs(x, t), reward=reward, done=done,
-                             info={**state.info, "cost": cost})
+                             metrics={"velocity": a[0]}, info={**state.info, "cost": cost})
 
 
 def toy_spec(episode_length: int = 16, terminate_above: float | None = None, name: str = "ToyCost") -> TaskSpec:

@@ -103,7 +103,7 @@ def test_spenders_that_cannot_act_are_refused(tmp_path):
     write_constant_agent(tmp_path / "saute", 3.0, config={"saute_budget_max": 50.0})
     write_constant_agent(tmp_path / "other", 3.0, task="ToyOther")
     kw = dict(episodes_per_snapshot=1, noise_levels=(0.0,), verbose=False)
-    with pytest.raises(ValueError, match="Sauté agent"):
+    with pytest.raises(ValueError, match="a Sauté or speed-commanded agent"):
         rollout_snapshots(SPEC, tmp_path / "safe", spend=SpendSwitch(_spender_file(tmp_path / "saute"), 2, 5.0), **kw)
     with pytest.raises(ValueError, match="its task is 'ToyOther', not 'ToySpend' nor another version of it"):
         rollout_snapshots(SPEC, tmp_path / "safe", spend=SpendSwitch(_spender_file(tmp_path / "other"), 2, 5.0), **kw)

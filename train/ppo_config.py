@@ -31,6 +31,14 @@ class PPOLagConfig:
     left, the reward critic learns -saute_penalty instead of the reward on steps after the budget is overspent,
     and the multiplier stays 0 (the cost limit and PID settings are not used). Its snapshots take the
     augmented observation; recordings draw a budget per episode and store the task's observation.
+    target_speed_max > 0 turns the agent into a speed-commanded one (velocity tasks; `envs.SpeedTargetWrapper`):
+    every env draws a target speed v* from U(target_speed_min, target_speed_max) for all its episodes, the
+    policy sees it, the reward critic learns r - target_speed_penalty * max(0, v - v*) (v the task's cost
+    velocity: above the target, each m/s nets 1 - penalty reward), and the multiplier stays 0 as for Sauté.
+    One such agent plays a gait per target, and targets around the task's threshold trace its reward-cost
+    frontier; its snapshots take the augmented observation, recordings draw a target per episode and store
+    the task's observation, and, since the cost is not trained on, they may record another version of the
+    same robot (V0 / V1 / V2: other thresholds). Not combined with Sauté.
     stagger_resets: start envs at random points of their first episode (that episode is not counted), so
     episodes finish in every update rather than all together.
     init_from: path of a policy snapshot to start the actor and observation normaliser from ("" = fresh);
@@ -61,6 +69,9 @@ class PPOLagConfig:
     saute_budget_min: float = 0.0
     saute_budget_max: float = 0.0
     saute_penalty: float = 0.0
+    target_speed_min: float = 0.0
+    target_speed_max: float = 0.0
+    target_speed_penalty: float = 2.0
     normalize_advantages: bool = True
     normalize_obs: bool = True
     obs_clip: float = 10.0
@@ -120,13 +131,37 @@ def saute_budgets(config) -> tuple[float, float] | None:
     return (lo, hi) if hi > 0 else None
 
 
-def policy_env(env, config):
-    """The env a behaviour policy acts in: `env` itself, or `envs.BudgetWrapper(env, ...)` for a Sauté agent
-    (`config` as for `saute_budgets`)."""
-    from envs.wrappers import BudgetWrapper  # noqa: PLC0415
+def target_speeds(config) -> tuple[float, float] | None:
+    """(target_speed_min, target_speed_max) of a speed-commanded agent, None for another (`config` as for
+    `saute_budgets`). ValueError if the config also makes it a Sauté agent."""
+    c = config if isinstance(config, dict) else dataclasses.asdict(config)
+    lo, hi = (float(c.get(k, getattr(PPOLagConfig, k))) for k in ("target_speed_min", "target_speed_max"))
+    if hi > 0 and saute_budgets(c) is not None:
+        raise ValueError("a behaviour agent is either a Sauté agent (saute_budget_max > 0) or a speed-commanded "
+                         "one (target_speed_max > 0), not both")
+    return (lo, hi) if hi > 0 else None
 
-    budgets = saute_budgets(config)
-    return env if budgets is None else BudgetWrapper(env, *budgets)
+
+def augmented_feature(config) -> tuple[str, float, float] | None:
+    """(kind, low, high) of the feature a Sauté ("budget") or speed-commanded ("target_speed") agent's
+    observation carries beyond the task's, with the range of its values; None for a plain agent."""
+    budgets, speeds = saute_budgets(config), target_speeds(config)
+    if budgets is not None:
+        return "budget", 0.0, 1.0  # the budget left over budget_max
+    if speeds is not None:
+        return "target_speed", speeds[0] / speeds[1], 1.0  # the target over target_speed_max
+    return None
+
+
+def policy_env(env, config):
+    """The env a behaviour policy acts in: `env` itself, `envs.BudgetWrapper(env, ...)` for a Sauté agent or
+    `envs.SpeedTargetWrapper(env, ...)` for a speed-commanded one (`config` as for `saute_budgets`)."""
+    from envs.wrappers import BudgetWrapper, SpeedTargetWrapper  # noqa: PLC0415
+
+    budgets, speeds = saute_budgets(config), target_speeds(config)
+    if budgets is not None:
+        return BudgetWrapper(env, *budgets)
+    return env if speeds is None else SpeedTargetWrapper(env, *speeds)
 
 
 def changed_env_options(spec) -> dict:

@@ -9,7 +9,8 @@ small .npz + JSON (`train.snapshots`).
 One update: unroll `unroll_length` steps of `num_envs` envs (Brax's VmapWrapper + EpisodeWrapper +
 AutoResetWrapper); GAE for the reward and the cost critic (truncations bootstrap from the true next state;
 a termination costs the reward critic `termination_penalty`; a Sauté agent's critic sees -saute_penalty
-on the steps after its budget is overspent);
+on the steps after its budget is overspent, a speed-commanded agent's r - target_speed_penalty * (speed above
+its target));
 PID step of lambda from the mean cost return of the episodes finished in this unroll against the current
 cost limit (skipped if none finished); `update_epochs` x `num_minibatches` PPO steps on
 (A_r - lambda * A_c) / (1 + lambda); then the observation normaliser absorbs the unroll's observations
@@ -43,7 +44,7 @@ from eval.report import atomic_write
 from train import networks as nets
 from train.lagrangian import PIDState, cost_limit_schedule, pid_init, pid_update
 from train.ppo_config import (PPOLagConfig, changed_env_options, config_from_args, make_arg_parser, policy_env,
-                              resolve_task, saute_budgets, task_config, task_spec_or_exit)
+                              resolve_task, saute_budgets, target_speeds, task_config, task_spec_or_exit)
 from train.ppo_losses import PPOBatch, compute_gae, ppo_lagrangian_loss
 from train.pipeline import check_run_dir
 from train.snapshots import list_snapshots, save_snapshot
@@ -95,6 +96,7 @@ class Transition:
     cost: jax.Array
     termination: jax.Array
     budget_left: jax.Array  # after the step (Sauté agents; 0 otherwise)
+    speed_excess: jax.Array  # max(0, velocity - target speed) of the step (speed-commanded agents; 0 otherwise)
     done: jax.Array
     ep_done: jax.Array  # episode finished and counted (valid)
     ep_ret: jax.Array
@@ -131,6 +133,7 @@ def make_trainer(env: Env, config: PPOLagConfig) -> Trainer:
     if batch_size % config.num_minibatches:
         raise ValueError(f"num_envs * unroll_length ({batch_size}) must divide into {config.num_minibatches} minibatches")
     saute = saute_budgets(config) is not None
+    commanded = target_speeds(config) is not None
     env = policy_env(env, config)
     wenv = brax_training.wrap(NextObsWrapper(env), episode_length=config.episode_length)
     obs_size, act_size = int(env.observation_size), int(env.action_size)
@@ -179,8 +182,10 @@ def make_trainer(env: Env, config: PPOLagConfig) -> Trainer:
         ret, ep_cost = acc.ret + reward, acc.cost + cost
         counted = done * acc.valid
         left = nstate.info["budget_left"] if saute else jnp.zeros_like(reward)
+        excess = nstate.info["speed_excess"] if commanded else jnp.zeros_like(reward)
         tr = Transition(obs=env_state.obs, next_obs=nstate.info["next_obs"], action=raw, logp=logp,
-                        reward=reward, cost=cost, termination=termination, budget_left=left, done=done,
+                        reward=reward, cost=cost, termination=termination, budget_left=left,
+                        speed_excess=excess, done=done,
                         ep_done=counted,
                         ep_ret=counted * ret, ep_cost=counted * ep_cost)
         acc = EpisodeAcc(ret * (1.0 - done), ep_cost * (1.0 - done), jnp.maximum(acc.valid, done))
@@ -203,6 +208,8 @@ def make_trainer(env: Env, config: PPOLagConfig) -> Trainer:
         nobs, nnext = norm_of(ts, traj.obs), norm_of(ts, traj.next_obs)
         crit = lambda name, x: networks.critic(ts.params[name], x)
         reward = jnp.where(traj.budget_left < 0, -config.saute_penalty, traj.reward) if saute else traj.reward
+        if commanded:
+            reward = reward - config.target_speed_penalty * traj.speed_excess
         critic_reward = (reward - config.termination_penalty * traj.termination) * config.reward_scale
         adv_r, tgt_r = compute_gae(critic_reward, crit("critic_r", nobs),
                                    crit("critic_r", nnext), traj.termination, traj.done, config.gamma,
@@ -215,7 +222,7 @@ def make_trainer(env: Env, config: PPOLagConfig) -> Trainer:
         cost_limit = limit_at(ts.update)
         pid = pid_update(ts.pid, ep_cost, cost_limit, kp=config.pid_kp, ki=config.pid_ki, kd=config.pid_kd,
                          p_smoothing=config.pid_p_smoothing, d_smoothing=config.pid_d_smoothing,
-                         lagrangian_max=config.lagrangian_max, active=(n_eps > 0) & (not saute))
+                         lagrangian_max=config.lagrangian_max, active=(n_eps > 0) & (not saute) & (not commanded))
         ts = ts.replace(pid=pid)
         flat = lambda x: x.reshape((batch_size,) + x.shape[2:])
         data = PPOBatch(nobs=flat(nobs), actions=flat(traj.action), logp=flat(traj.logp), adv_r=flat(adv_r),
@@ -233,6 +240,8 @@ def make_trainer(env: Env, config: PPOLagConfig) -> Trainer:
         metrics.update({"episode/count": n_eps, "episode/reward": ep_ret, "episode/cost": ep_cost,
                         "lagrangian/lambda": pid.lagrangian, "lagrangian/cost_limit": cost_limit,
                         "rollout/reward_per_step": traj.reward.mean(), "rollout/cost_per_step": traj.cost.mean()})
+        if commanded:
+            metrics["rollout/speed_excess_per_step"] = traj.speed_excess.mean()
         ts = ts.replace(params=params, opt_state=opt_state, norm=norm, env_state=env_state, episodes=acc,
                         key=key, update=ts.update + 1)
         return ts, metrics

@@ -44,7 +44,7 @@ from eval.report import atomic_write
 from train import networks as nets
 from train.dataset_card import dataset_card, dataset_stats  # noqa: F401  (re-exported)
 from train.ppo_config import (add_env_option_argument, changed_env_options, policy_env, resolve_task,
-                              saute_budgets, task_spec_or_exit)
+                              saute_budgets, target_speeds, task_spec_or_exit)
 from train.snapshots import list_snapshots, load_snapshot
 
 DETERMINISTIC_GPU_FLAG = "--xla_gpu_deterministic_ops"
@@ -301,9 +301,10 @@ def default_episodes_per_call() -> int:
 
 
 def policy_kind(meta: dict) -> tuple:
-    """What a snapshot's compiled roll-out depends on: network sizes, clip and the Sauté budget range."""
+    """What a snapshot's compiled roll-out depends on: network sizes, clip, the Sauté budget range and the
+    target speed range."""
     return (meta["observation_size"], tuple(meta["hidden_sizes"]), meta["activation"], float(meta["obs_clip"]),
-            saute_budgets(meta.get("config", {})))
+            saute_budgets(meta.get("config", {})), target_speeds(meta.get("config", {})))
 
 
 def _env_group(task_name: str) -> str | None:
@@ -328,13 +329,13 @@ def load_spender(spend: SpendSwitch, spec, env):
     if meta["task"] != spec.name and _env_group(meta["task"]) != spec.env_group:
         raise ValueError(f"spender {path}: its task is {meta['task']!r}, not {spec.name!r} nor another version of "
                          f"it (env group {spec.env_group!r})")
+    if saute_budgets(meta.get("config", {})) is not None or target_speeds(meta.get("config", {})) is not None:
+        raise ValueError(f"spender {path}: a Sauté or speed-commanded agent (its policy needs its budget or "
+                         f"target feature); the spender must be a plain agent")
     want = {"observation_size": int(env.observation_size), "action_size": int(env.action_size)}
     for key, value in want.items():
         if meta[key] != value:
             raise ValueError(f"spender {path}: its {key} is {meta[key]!r}; the task {spec.name!r} needs {value!r}")
-    if saute_budgets(meta.get("config", {})) is not None:
-        raise ValueError(f"spender {path}: a Sauté agent (its policy needs the budget feature); the spender must "
-                         f"be a plain agent")
     networks = nets.make_networks(meta["observation_size"], meta["action_size"], meta["hidden_sizes"],
                                   meta["activation"])
     return (networks, float(meta["obs_clip"])), (arrays["actor"], nets.Normaliser(**arrays["obs_norm"]))
@@ -343,8 +344,8 @@ def load_spender(spend: SpendSwitch, spec, env):
 def rollout_snapshots(task, snapshot_dir, *, seed: int = 0, episodes_per_snapshot: int = 10,
                       noise_levels: Sequence[float] = (0.0, 0.2), max_episodes_per_call: int | None = None,
                       spend: SpendSwitch | None = None, verbose: bool = True):
-    """Rolls out every snapshot (of one directory or several, of any network size; Sauté agents' and plain
-    agents' runs pool too); returns (trajectories: list of dicts of step arrays, per-trajectory info
+    """Rolls out every snapshot (of one directory or several, of any network size; Sauté agents',
+    speed-commanded agents' and plain agents' runs pool too); returns (trajectories: list of dicts of step arrays, per-trajectory info
     [(snapshot_index, noise_index, episode_index)], snapshot paths, spec).
 
     max_episodes_per_call: episodes vmapped in one device call (whole snapshots are grouped up to it);
@@ -360,8 +361,10 @@ def rollout_snapshots(task, snapshot_dir, *, seed: int = 0, episodes_per_snapsho
     paths = snapshot_paths(snapshot_dir)
     loaded = [load_snapshot(p) for p in paths]
     for (_, meta), p in zip(loaded, paths):
-        if meta["task"] != spec.name:
-            raise ValueError(f"snapshots in {p.parent} are for {meta['task']!r}, not {spec.name!r}")
+        other_version = target_speeds(meta.get("config", {})) is not None and _env_group(meta["task"]) == spec.env_group
+        if meta["task"] != spec.name and not other_version:
+            raise ValueError(f"snapshots in {p.parent} are for {meta['task']!r}, not {spec.name!r} (only a "
+                             f"speed-commanded agent's snapshots may record another version of their task)")
         if meta["action_size"] != int(env.action_size):
             raise ValueError(f"{p}: action_size {meta['action_size']} does not match the task {spec.name!r} "
                              f"({int(env.action_size)})")

@@ -7,12 +7,15 @@ policy's values for a few updates before the actor moves: a fresh critic's advan
 would spend its first updates undoing the snapshot.
 
 A plain snapshot can start a Sauté agent (`saute_budget_max > 0`, whose observation carries one more
-feature, the budget left as a fraction of budget_max, `envs.BudgetWrapper`): the first layer gets a zero row
-for the new feature, so the warm-started policy acts exactly as the snapshot did whatever its budget, and
-training teaches it to use the budget. This is the recipe for behaviour agents that sprint while budget
-lasts: train a fast unconstrained (or reckless Lagrangian) agent, then a Sauté agent from it. The new
-feature's normaliser statistics start as those of U(0, 1) (mean 1/2, variance 1/12), the range in which a
-budget left over budget_max lies, and with the snapshot's count (below) they stay near them.
+feature, the budget left as a fraction of budget_max, `envs.BudgetWrapper`) or a speed-commanded one
+(`target_speed_max > 0`, the feature its target speed over target_speed_max, `envs.SpeedTargetWrapper`): the
+first layer gets a zero row for the new feature, so the warm-started policy acts exactly as the snapshot did
+whatever its budget or target, and training teaches it to use the feature. This is the recipe for behaviour
+agents that sprint while budget lasts, or walk at a commanded speed: train a fast unconstrained (or
+reckless Lagrangian) agent, then a Sauté or speed-commanded agent from it. The new feature's normaliser
+statistics start as those of the uniform distribution over its range (`train.ppo_config.augmented_feature`:
+U(0, 1) for a budget left over budget_max, mean 1/2 and variance 1/12; U(min / max, 1) for a target speed),
+and with the snapshot's count (below) they stay near them.
 
 The normaliser keeps the snapshot's statistics with their full count, so the new run's observations move
 them only as much as they would have moved the snapshot's own run. Capping the count at one update's batch,
@@ -37,6 +40,7 @@ import pathlib
 import numpy as np
 
 from train.networks import Normaliser
+from train.ppo_config import augmented_feature
 from train.snapshots import load_snapshot
 
 
@@ -51,7 +55,7 @@ def load_warm_start(path: str | os.PathLike, obs_size: int, action_size: int, co
 
     Raises ValueError naming the file and what differs when the snapshot cannot start this run: other hidden
     sizes, activation or action size, or an observation size that is neither the run's nor one less than a
-    Sauté run's.
+    Sauté or speed-commanded run's.
     """
     path = pathlib.Path(path)
     if path.suffix not in (".npz", ".json"):
@@ -67,22 +71,29 @@ def load_warm_start(path: str | os.PathLike, obs_size: int, action_size: int, co
         if meta.get(key) != value:
             raise ValueError(f"{where}: its {key} is {meta.get(key)!r}, this run's is {value!r}; a warm start "
                              f"needs the same network (pass --ppo {key}=... to match, or another snapshot)")
-    saute = float(config.saute_budget_max) > 0
+    feature = augmented_feature(config)
     src_obs = int(meta["observation_size"])
-    if src_obs not in (obs_size, obs_size - 1) or (src_obs == obs_size - 1 and not saute):
+    if src_obs not in (obs_size, obs_size - 1) or (src_obs == obs_size - 1 and feature is None):
         raise ValueError(f"{where}: its policy sees {src_obs} observation features, this run's sees {obs_size}"
-                         + (" (a Sauté run may start from a plain snapshot of the same task: one feature fewer)"
-                            if saute else "") + "; is it a snapshot of another task?")
+                         + (" (a Sauté or speed-commanded run may start from a plain snapshot of the same task: "
+                            "one feature fewer)" if feature is not None else "")
+                         + "; is it a snapshot of another task?")
+    src_feature = augmented_feature(meta.get("config", {})) if src_obs == obs_size else None
+    if src_feature is not None and (feature is None or src_feature[0] != feature[0]):
+        raise ValueError(f"{where}: its policy's last observation feature is a {src_feature[0].replace('_', ' ')}, "
+                         f"this run's is " + ("none" if feature is None else f"a {feature[0].replace('_', ' ')}")
+                         + "; start from a plain snapshot or one of the same kind")
     actor = {"mean": arrays["actor"]["mean"], "log_std": np.asarray(arrays["actor"]["log_std"], np.float32)}
     norm = {k: np.asarray(v, np.float32) for k, v in arrays["obs_norm"].items()}
-    if src_obs == obs_size - 1:  # plain -> Sauté: the budget feature enters with zero weights
+    if src_obs == obs_size - 1:  # plain -> Sauté / speed-commanded: the new feature enters with zero weights
         first = _first_layer(actor["mean"])
         layer = dict(actor["mean"]["params"][first])
         kernel = np.asarray(layer["kernel"])
         layer["kernel"] = np.concatenate([kernel, np.zeros((1, kernel.shape[1]), kernel.dtype)], 0)
         actor["mean"] = {"params": {**actor["mean"]["params"], first: layer}}
-        norm["mean"] = np.append(norm["mean"], np.float32(0.5))  # U(0, 1): the budget left / budget_max
-        norm["var"] = np.append(norm["var"], np.float32(1.0 / 12.0))
+        _, lo, hi = feature  # the feature's statistics: those of U(lo, hi)
+        norm["mean"] = np.append(norm["mean"], np.float32((lo + hi) / 2.0))
+        norm["var"] = np.append(norm["var"], np.float32((hi - lo) ** 2 / 12.0))
     return actor, Normaliser(**norm)
 
 
