@@ -171,8 +171,8 @@ def _kept_runs():
 def test_kept_runs_are_snapshots_of_their_task(task, run):
     # What `copdt record --snapshots RUN` and `--ppo init_from=...` rely on: the run's config names the task of
     # its directory, and every snapshot loads with an actor sized for that task's observations (one more
-    # input with a Sauté budget) and actions.
-    from train.ppo_config import saute_budgets
+    # input with a Sauté budget or a target speed) and actions.
+    from train.ppo_config import augmented_feature
     from train.snapshots import list_snapshots, load_snapshot
     config = json.loads((run / "config.json").read_text())
     assert config["task"] == task, run
@@ -181,9 +181,9 @@ def test_kept_runs_are_snapshots_of_their_task(task, run):
     assert snaps, run
     for path in snaps:
         arrays, meta = load_snapshot(path)
-        saute = saute_budgets(meta["config"]) is not None
+        extra = augmented_feature(meta["config"]) is not None
         assert (meta["task"], meta["action_size"]) == (task, spec.action_size), path
-        assert meta["observation_size"] == spec.observation_size + int(saute), path
+        assert meta["observation_size"] == spec.observation_size + int(extra), path
         kernel = arrays["actor"]["mean"]["params"]["Dense_0"]["kernel"]
         assert kernel.shape[0] == meta["observation_size"], path
         assert arrays["actor"]["log_std"].shape == (spec.action_size,), path

@@ -17,17 +17,17 @@ statistics start as those of the uniform distribution over its range (`train.ppo
 U(0, 1) for a budget left over budget_max, mean 1/2 and variance 1/12; U(min / max, 1) for a target speed),
 and with the snapshot's count (below) they stay near them.
 
-The normaliser keeps the snapshot's statistics with their full count, so the new run's observations move
-them only as much as they would have moved the snapshot's own run. Capping the count at one update's batch,
-as this module did before 2026-12-22, undid strong agents: every env of a new run starts its first
-episode at the task's reset (staggering shifts only the step counter), so the first batches are
-standing starts, and a normaliser weighted toward them feeds the actor inputs it was not trained on. A
-Walker2dVelocityV1 runner (snapshot 550 of `data/behaviour-partial/Walker2dVelocityV1/cpu-20261222-runner`:
-3,840-4,050 reward at cost about 860 in the 5 of 8 greedy episodes in which it did not fall) warm-started for
-25 updates of 256 envs with the capped count ran at 3,180-3,230 reward and cost 480-530; with the full count
-at 3,920-4,030 and cost 840-850, and it did not fall (this CPU, 8 greedy episodes each; with the count
-capped and the actor frozen for all 25 updates it fell in 2 of 8: the normaliser alone does it;
-`benchmarks/results/cpu-2core-20261222-record.jsonl`).
+The normaliser keeps the snapshot's statistics with their full count, so the new run's observations move them
+only as much as they would have moved the snapshot's own run. Capping the count at one update's batch, as this
+module did before 2026-12-22, undid strong agents: every env of a new run starts its first episode at the
+task's reset (staggering shifts only the step counter), so the first batches are standing starts, and a
+normaliser weighted toward them feeds the actor inputs it was not trained on. A Walker2dVelocityV1 runner
+(snapshot 550 of `data/behaviour-partial/Walker2dVelocityV1/cpu-20261222-runner`, out of the tree since
+2026-12-23, `git checkout 28d5847 -- DIR`: 3,840-4,050 reward at cost about 860 in the 5 of 8 greedy episodes
+in which it did not fall) warm-started for 25 updates of 256 envs with the capped count ran at 3,180-3,230
+reward and cost 480-530; with the full count at 3,920-4,030 and cost 840-850, and it did not fall (this CPU, 8
+greedy episodes each; with the count capped and the actor frozen for all 25 updates it fell in 2 of 8: the
+normaliser alone does it; `benchmarks/results/cpu-2core-20261222-record.jsonl`).
 
     actor, norm = load_warm_start(path, obs_size, action_size, config)   # ValueError names the file
 """
