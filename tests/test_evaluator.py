@@ -1,5 +1,10 @@
 """The batched evaluator against a plain sequential Python rollout (same policy, same seeds): returns stop
-at the first done (the reference loop breaks there), fresh initial states per episode, chunking, errors."""
+at the first done (the reference loop breaks there), fresh initial states per episode, chunking, errors.
+
+The task is the toy of tests/_toy_env.py, registered for this module, with random terminations: what is
+tested does not depend on the physics, and an MJX task would spend minutes of the suite compiling its step
+twice (the evaluator's graph and the reference loop's); the MJX tasks run in the evaluator in
+tests/test_budget_following.py and tests/test_cli.py."""
 
 
 import dataclasses
@@ -14,22 +19,35 @@ from copdt_jax.dataset import build_bank
 from copdt_jax.networks import init_params, make_copdt_networks
 from copdt_jax.policy import EpisodeInput, make_policy
 from copdt_jax.synthetic import synthetic_task
+from envs import registry
 from eval import evaluator
+from tests._toy_env import toy_spec
 from tests.test_pipeline_policy import tiny_cfg
 from train import pipeline
 
-TASK, LENGTH = "HopperVelocityV1", 50
+TASK, LENGTH = "ToyEvalTerminating", 50
 
 
 @pytest.fixture(scope="module")
-def model(tmp_path_factory):
+def toy_task():
+    """TASK in the registry for this module: the toy env, ending an episode with probability 0.05 a step."""
+    registry.names()  # the families load into the dicts first, so that the restored dicts hold them
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(registry, "_SPECS", dict(registry._SPECS))
+        mp.setattr(registry, "_ALIASES", dict(registry._ALIASES))
+        registry.register(toy_spec(episode_length=LENGTH, terminate_above=0.9, name=TASK))
+        yield TASK
+
+
+@pytest.fixture(scope="module")
+def model(tmp_path_factory, toy_task):
     spec = envs.spec(TASK)
     const, data = synthetic_task(0, TASK, spec.env_group, spec.observation_size, spec.action_size, 50, 6)
     bank, info = build_bank([(const, data)])
     cfg = tiny_cfg()
     nets = make_copdt_networks(cfg, 1, info.obs_dim, info.act_dim)
     params = init_params(nets, jax.random.PRNGKey(3))
-    # Scale the action head up so the untrained policy acts strongly and Hopper falls (terminations).
+    # Scale the action head up so the untrained policy acts strongly (saturated actions).
     params["dt"]["action_out"] = jax.tree.map(lambda x: 30.0 * x, params["dt"]["action_out"])
     d = tmp_path_factory.mktemp("model")
     return pipeline.load_model(pipeline.save_model(d / "model", cfg, nets, params, bank, info))
