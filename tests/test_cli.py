@@ -10,7 +10,9 @@ import pytest
 from train import cli
 
 DATA = next((pathlib.Path(__file__).resolve().parents[1] / "data" / "bundled").glob("OfflineSwimmerVelocityGymnasium-v1-*.hdf5"))
-EVAL = ["--episodes", "2", "--seeds", "0", "--episode-length", "12"]
+# 4 episodes a chunk: the sweep's 8 (two beta_ends) then run in the shapes of the eval's 4, and its roll-out
+# comes from the compilation cache instead of compiling again.
+EVAL = ["--episodes", "2", "--seeds", "0", "--episode-length", "12", "--max-parallel", "4"]
 
 
 @pytest.fixture(scope="module")

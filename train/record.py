@@ -8,7 +8,10 @@
    clip(mean + N(0, sigma^2), -1, 1); 0.0 is the deterministic policy). Episodes run in parallel (vmap
    over snapshots x noise levels x episodes, a loop over the time limit that stops once every episode of
    the batch has ended); an episode ends at its first termination (`terminals`) or at the time limit
-   (`timeouts`, only when not terminated); the steps after the end are dropped.
+   (`timeouts`, only when not terminated); the steps after the end are dropped. Sauté and speed-commanded
+   agents (`train.ppo_config.policy_env`) act in their augmented task, with a budget or target speed drawn
+   per episode, and the recorded observations are the task's own; a speed-commanded agent, which is not
+   trained on the cost, may record another version of its task (the same env group: V0 / V1 / V2).
 2. All trajectories are pooled and grid-filtered in (cost return, reward return) space (`grid_filter`, as
    DSRL's 60 x 50 filter: dense bins are thinned to `max_per_bin` at random).
 3. The kept trajectories (in snapshot, noise, episode order) are written with `copdt_jax.dsrl_io` as
@@ -485,7 +488,8 @@ def main(argv=None) -> int:
     p.add_argument("--task", required=True, help="task name, e.g. HopperVelocityV1")
     p.add_argument("--snapshots", required=True, nargs="+", metavar="DIR",
                    help="directory of snapshot_*.npz/.json (train.ppo_lagrangian); several directories (several "
-                        "behaviour runs) are pooled into one dataset")
+                        "behaviour runs) are pooled into one dataset; a speed-commanded agent's run may be of "
+                        "another version of the task (V0 / V1 / V2)")
     p.add_argument("--out", required=True, help="output directory (DSRL file name) or an explicit .hdf5 path")
     p.add_argument("--seed", type=int, default=0, help="seed of the rollouts and of the filter (default 0)")
     p.add_argument("--episodes-per-snapshot", type=int, default=10, help="episodes per snapshot and noise level")
