@@ -3,8 +3,8 @@ at the first done (the reference loop breaks there), fresh initial states per ep
 
 The task is the toy of tests/_toy_env.py, registered for this module, with random terminations: what is
 tested does not depend on the physics, and an MJX task would spend minutes of the suite compiling its step
-twice (the evaluator's graph and the reference loop's); the MJX tasks run in the evaluator in
-tests/test_budget_following.py and tests/test_cli.py."""
+twice (the evaluator's graph and the reference loop's); an MJX task (SwimmerVelocityV1) runs in the
+evaluator in tests/test_cli.py and tests/test_device_scripts.py."""
 
 
 import dataclasses
