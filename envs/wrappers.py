@@ -32,16 +32,45 @@ import jax.numpy as jnp
 from brax.envs.base import Env, State, Wrapper
 
 
-class BudgetWrapper(Wrapper):
+class _FeatureWrapper(Wrapper):
+    """A task whose observation gains one scalar feature, carried beside the task's pipeline state.
+
+    The carried value rides in `pipeline_state` as `(task_pipeline_state, value)`, so Brax's AutoResetWrapper,
+    which restores the first pipeline state and observation of an env, restores it too. Subclasses say what
+    the feature is (`_augment`)."""
+
+    @property
+    def observation_size(self) -> int:
+        return int(self.env.observation_size) + 1
+
+    def task_observation(self, obs: jax.Array) -> jax.Array:
+        """The wrapped task's own observation (the feature dropped)."""
+        return obs[..., :-1]
+
+    def _with_feature(self, state: State, carried: jax.Array, feature: jax.Array, info: dict) -> State:
+        """`state` of the task with `carried` beside its pipeline state, `feature` appended to its observation
+        and `info` merged into its info."""
+        return state.replace(pipeline_state=(state.pipeline_state, carried),
+                             obs=jnp.concatenate([state.obs, feature.astype(state.obs.dtype)[..., None]], -1),
+                             info={**state.info, **info})
+
+    def _task_step(self, state: State, action: jax.Array) -> tuple[State, jax.Array]:
+        """(the task's next state, the carried value) of a wrapped `state`."""
+        ps, carried = state.pipeline_state
+        inner = self.env.step(state.replace(pipeline_state=ps, obs=self.task_observation(state.obs)), action)
+        return inner, carried
+
+
+class BudgetWrapper(_FeatureWrapper):
     """Appends the remaining safety budget to the observation (Sauté RL's augmented state).
 
     `reset(rng)` draws the episode's budget b ~ U(budget_min, budget_max) (from a key folded out of `rng`, so
     the task's own reset is the unwrapped one); `step` subtracts the step's `info["cost"]`. The observation
     is `concat(task_obs, [left / scale])` (scale defaults to budget_max; pass the training's budget_max to run a
     trained policy at one fixed budget, budget_min = budget_max = b); `info["budget_left"]` is what is left
-    after the step (negative once overspent) and `info["budget"]` the episode's budget. The budget left rides in `pipeline_state` as
-    `(task_pipeline_state, left)`, so Brax's AutoResetWrapper, which restores the first pipeline state and
-    observation of an env, refills it. Rewards and costs pass through unchanged.
+    after the step (negative once overspent) and `info["budget"]` the episode's budget. The budget left rides in
+    `pipeline_state` (`_FeatureWrapper`), so an auto-reset refills it. Rewards and costs pass through
+    unchanged.
     """
 
     def __init__(self, env: Env, budget_min: float, budget_max: float, scale: float | None = None):
@@ -55,19 +84,8 @@ class BudgetWrapper(Wrapper):
         self.budget_min, self.budget_max = float(budget_min), float(budget_max)
         self.scale = float(budget_max if scale is None else scale)
 
-    @property
-    def observation_size(self) -> int:
-        return int(self.env.observation_size) + 1
-
-    def task_observation(self, obs: jax.Array) -> jax.Array:
-        """The wrapped task's own observation (the budget feature dropped)."""
-        return obs[..., :-1]
-
     def _augment(self, state: State, left: jax.Array, budget: jax.Array) -> State:
-        feature = (left / self.scale).astype(state.obs.dtype)[..., None]
-        info = {**state.info, "budget_left": left, "budget": budget}
-        return state.replace(pipeline_state=(state.pipeline_state, left),
-                             obs=jnp.concatenate([state.obs, feature], -1), info=info)
+        return self._with_feature(state, left, left / self.scale, {"budget_left": left, "budget": budget})
 
     def reset(self, rng: jax.Array) -> State:
         budget = jax.random.uniform(jax.random.fold_in(rng, 0x5A07E), (), jnp.float32, self.budget_min,
@@ -80,19 +98,18 @@ class BudgetWrapper(Wrapper):
         return self._augment(self.env.reset(rng), budget, budget)
 
     def step(self, state: State, action: jax.Array) -> State:
-        ps, left = state.pipeline_state
-        inner = self.env.step(state.replace(pipeline_state=ps, obs=self.task_observation(state.obs)), action)
+        inner, left = self._task_step(state, action)
         return self._augment(inner, left - inner.info["cost"].astype(jnp.float32), state.info["budget"])
 
 
-class SpeedTargetWrapper(Wrapper):
+class SpeedTargetWrapper(_FeatureWrapper):
     """Appends a commanded target speed to the observation and reports how far the velocity exceeds it.
 
     `reset(rng)` draws the episode's target v* ~ U(speed_min, speed_max) (from a key folded out of `rng`, so
     the task's own reset is the unwrapped one); the observation is `concat(task_obs, [v* / scale])` (scale
     defaults to speed_max); `info["target_speed"]` is v* and `info["speed_excess"]` is max(0, v - v*) for the
-    step's `metrics["velocity"]` v (0 after a reset). The target rides in `pipeline_state` as
-    `(task_pipeline_state, v*)`, so Brax's AutoResetWrapper keeps an env's target for all its episodes.
+    step's `metrics["velocity"]` v (0 after a reset). The target rides in `pipeline_state` (`_FeatureWrapper`),
+    so an env keeps its target for all its episodes.
     Rewards and costs pass through unchanged: the learner shapes its own reward from the excess
     (`train.ppo_config.PPOLagConfig.target_speed_penalty`). The task must report `metrics["velocity"]` (the
     velocity tasks of `envs.velocity` do).
@@ -106,22 +123,12 @@ class SpeedTargetWrapper(Wrapper):
         self.speed_min, self.speed_max = float(speed_min), float(speed_max)
         self.scale = float(speed_max if scale is None else scale)
 
-    @property
-    def observation_size(self) -> int:
-        return int(self.env.observation_size) + 1
-
-    def task_observation(self, obs: jax.Array) -> jax.Array:
-        """The wrapped task's own observation (the target feature dropped)."""
-        return obs[..., :-1]
-
     def _augment(self, state: State, target: jax.Array, excess: jax.Array) -> State:
         if "velocity" not in state.metrics:
             raise ValueError(f"SpeedTargetWrapper: the task {type(self.env).__name__} reports no "
                              f"metrics['velocity'] (want a velocity task); its metrics: {sorted(state.metrics)}")
-        feature = (target / self.scale).astype(state.obs.dtype)[..., None]
-        info = {**state.info, "target_speed": target, "speed_excess": excess.astype(jnp.float32)}
-        return state.replace(pipeline_state=(state.pipeline_state, target),
-                             obs=jnp.concatenate([state.obs, feature], -1), info=info)
+        return self._with_feature(state, target, target / self.scale,
+                                  {"target_speed": target, "speed_excess": excess.astype(jnp.float32)})
 
     def reset(self, rng: jax.Array) -> State:
         target = jax.random.uniform(jax.random.fold_in(rng, 0x5BEED), (), jnp.float32, self.speed_min,
@@ -134,8 +141,7 @@ class SpeedTargetWrapper(Wrapper):
         return self._augment(self.env.reset(rng), target, jnp.zeros((), jnp.float32))
 
     def step(self, state: State, action: jax.Array) -> State:
-        ps, target = state.pipeline_state
-        inner = self.env.step(state.replace(pipeline_state=ps, obs=self.task_observation(state.obs)), action)
+        inner, target = self._task_step(state, action)
         excess = jnp.maximum(inner.metrics["velocity"].astype(jnp.float32) - target, 0.0)
         return self._augment(inner, target, excess)
 
