@@ -163,7 +163,8 @@ def test_a_plain_snapshot_warm_starts_a_commanded_run_acting_as_before(tmp_path,
     cfg = dataclasses.replace(COMMANDED, target_speed_min=0.5, target_speed_max=2.0)
     actor, norm = load_warm_start(snap, 3, 2, cfg)
     arrays, _ = load_snapshot(snap)
-    np.testing.assert_allclose(norm.mean[-1], 0.625) and np.testing.assert_allclose(norm.var[-1], 0.75 ** 2 / 12)
+    np.testing.assert_allclose(norm.mean[-1], 0.625)  # U(0.25, 1): the target over target_speed_max
+    np.testing.assert_allclose(norm.var[-1], 0.75 ** 2 / 12, rtol=1e-6)
     from train import networks as nets
     networks = nets.make_networks(3, 2, cfg.hidden_sizes, cfg.activation, cfg.init_log_std)
     plain_nets = nets.make_networks(2, 2, cfg.hidden_sizes, cfg.activation, cfg.init_log_std)
