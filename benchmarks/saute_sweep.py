@@ -45,7 +45,7 @@ def main(argv=None) -> None:
         from brax.envs.base import Wrapper
 
         from train import networks as nets
-        from train.ppo_config import policy_env, resolve_task, saute_budgets, target_speeds
+        from train.ppo_config import augmented_feature, policy_env, resolve_task, target_speeds
         from train.record import make_episode_fn, policy_kind
         from train.snapshots import load_snapshot
 
@@ -77,8 +77,8 @@ def main(argv=None) -> None:
     sweeps = {}
     for path in map(pathlib.Path, a.snapshots):
         arrays, meta = load_snapshot(path)
-        saute, speeds = saute_budgets(meta.get("config", {})), target_speeds(meta.get("config", {}))
-        if saute is None and speeds is None:
+        speeds = target_speeds(meta.get("config", {}))
+        if augmented_feature(meta.get("config", {})) is None:
             p.error(f"{path}: neither a Sauté nor a speed-commanded agent's snapshot (its config has neither "
                     f"saute_budget_max > 0 nor target_speed_max > 0)")
         if a.task is not None and speeds is None:

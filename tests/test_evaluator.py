@@ -1,7 +1,7 @@
 """The batched evaluator against a plain sequential Python rollout (same policy, same seeds): returns stop
 at the first done (the reference loop breaks there), fresh initial states per episode, chunking, errors.
 
-The task is the toy of tests/_toy_env.py, registered for this module, with random terminations: what is
+The task is the toy of tests/_toy_env.py, registered under its own name, with random terminations: what is
 tested does not depend on the physics, and an MJX task would spend minutes of the suite compiling its step
 twice (the evaluator's graph and the reference loop's); an MJX task (SwimmerVelocityV1) runs in the
 evaluator in tests/test_cli.py and tests/test_device_scripts.py."""
@@ -19,7 +19,6 @@ from copdt_jax.dataset import build_bank
 from copdt_jax.networks import init_params, make_copdt_networks
 from copdt_jax.policy import EpisodeInput, make_policy
 from copdt_jax.synthetic import synthetic_task
-from envs import registry
 from eval import evaluator
 from tests._toy_env import toy_spec
 from tests.test_pipeline_policy import tiny_cfg
@@ -30,13 +29,9 @@ TASK, LENGTH = "ToyEvalTerminating", 50
 
 @pytest.fixture(scope="module")
 def toy_task():
-    """TASK in the registry for this module: the toy env, ending an episode with probability 0.05 a step."""
-    registry.names()  # the families load into the dicts first, so that the restored dicts hold them
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(registry, "_SPECS", dict(registry._SPECS))
-        mp.setattr(registry, "_ALIASES", dict(registry._ALIASES))
-        registry.register(toy_spec(episode_length=LENGTH, terminate_above=0.9, name=TASK))
-        yield TASK
+    """TASK in the registry: the toy env, ending an episode with probability 0.05 a step."""
+    envs.register(toy_spec(episode_length=LENGTH, terminate_above=0.9, name=TASK))
+    return TASK
 
 
 @pytest.fixture(scope="module")

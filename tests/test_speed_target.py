@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 from brax.envs.wrappers import training as brax_training
 
-from envs import SpeedTargetWrapper, registry
+import envs
+from envs import SpeedTargetWrapper
 from tests._toy_env import ToyCostEnv, toy_spec
 from train import record as rec
 from train.ppo_config import PPOLagConfig, augmented_feature, policy_env, target_speeds
@@ -120,14 +121,11 @@ def test_a_trained_agent_pays_more_cost_for_a_higher_target():
 
 
 @pytest.fixture
-def toy_versions(monkeypatch):
+def toy_versions():
     """Two registered versions of the toy task (one env group), as V0 / V1 of a velocity task."""
-    registry.names()  # the families load into the dicts first, so that the restored dicts hold them
-    monkeypatch.setattr(registry, "_SPECS", dict(registry._SPECS))
-    monkeypatch.setattr(registry, "_ALIASES", dict(registry._ALIASES))
     v0, v1 = toy_spec(name="ToyCostV0"), toy_spec(name="ToyCostV1")
-    registry.register(v0)
-    registry.register(v1)
+    envs.register(v0)
+    envs.register(v1)
     return v0, v1
 
 

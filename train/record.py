@@ -46,8 +46,8 @@ from copdt_jax import dsrl_io, loops
 from eval.report import atomic_write
 from train import networks as nets
 from train.dataset_card import dataset_card, dataset_stats  # noqa: F401  (re-exported)
-from train.ppo_config import (add_env_option_argument, changed_env_options, policy_env, resolve_task,
-                              saute_budgets, target_speeds, task_spec_or_exit)
+from train.ppo_config import (add_env_option_argument, augmented_feature, changed_env_options, policy_env,
+                              resolve_task, saute_budgets, target_speeds, task_spec_or_exit)
 from train.snapshots import list_snapshots, load_snapshot
 
 DETERMINISTIC_GPU_FLAG = "--xla_gpu_deterministic_ops"
@@ -332,7 +332,7 @@ def load_spender(spend: SpendSwitch, spec, env):
     if meta["task"] != spec.name and _env_group(meta["task"]) != spec.env_group:
         raise ValueError(f"spender {path}: its task is {meta['task']!r}, not {spec.name!r} nor another version of "
                          f"it (env group {spec.env_group!r})")
-    if saute_budgets(meta.get("config", {})) is not None or target_speeds(meta.get("config", {})) is not None:
+    if augmented_feature(meta.get("config", {})) is not None:
         raise ValueError(f"spender {path}: a Sauté or speed-commanded agent (its policy needs its budget or "
                          f"target feature); the spender must be a plain agent")
     want = {"observation_size": int(env.observation_size), "action_size": int(env.action_size)}
