@@ -170,19 +170,24 @@ def _kept_runs():
 @pytest.mark.parametrize("task,run", _kept_runs(), ids=lambda x: x if isinstance(x, str) else x.name)
 def test_kept_runs_are_snapshots_of_their_task(task, run):
     # What `copdt record --snapshots RUN` and `--ppo init_from=...` rely on: the run's config names the task of
-    # its directory, and every snapshot loads with an actor sized for that task's observations (one more
-    # input with a Sauté budget or a target speed) and actions.
+    # its directory (a speed-commanded run, whose cost is not trained on, may be kept under another version of
+    # its task: HopperVelocityV0 holds a run trained on V1), and every snapshot loads with an actor sized for
+    # that task's observations (one more input with a Sauté budget or a target speed) and actions.
     from train.ppo_config import augmented_feature
     from train.snapshots import list_snapshots, load_snapshot
     config = json.loads((run / "config.json").read_text())
-    assert config["task"] == task, run
     spec = envs.spec(task)
+    feature = augmented_feature(config["config"])
+    if feature is not None and feature[0] == "target_speed":
+        assert envs.spec(config["task"]).env_group == spec.env_group, run
+    else:
+        assert config["task"] == task, run
     snaps = list_snapshots(run)
     assert snaps, run
     for path in snaps:
         arrays, meta = load_snapshot(path)
         extra = augmented_feature(meta["config"]) is not None
-        assert (meta["task"], meta["action_size"]) == (task, spec.action_size), path
+        assert (meta["task"], meta["action_size"]) == (config["task"], spec.action_size), path
         assert meta["observation_size"] == spec.observation_size + int(extra), path
         kernel = arrays["actor"]["mean"]["params"]["Dense_0"]["kernel"]
         assert kernel.shape[0] == meta["observation_size"], path
