@@ -174,14 +174,11 @@ def test_kept_runs_are_snapshots_of_their_task(task, run):
     # its task: HopperVelocityV0 holds a run trained on V1), and every snapshot loads with an actor sized for
     # that task's observations (one more input with a Sauté budget or a target speed) and actions.
     from train.ppo_config import augmented_feature
+    from train.record import may_record_on
     from train.snapshots import list_snapshots, load_snapshot
     config = json.loads((run / "config.json").read_text())
     spec = envs.spec(task)
-    feature = augmented_feature(config["config"])
-    if feature is not None and feature[0] == "target_speed":
-        assert envs.spec(config["task"]).env_group == spec.env_group, run
-    else:
-        assert config["task"] == task, run
+    assert may_record_on(config, spec), run
     snaps = list_snapshots(run)
     assert snaps, run
     for path in snaps:

@@ -297,6 +297,14 @@ def snapshot_paths(snapshot_dir) -> list[pathlib.Path]:
     return paths
 
 
+def may_record_on(meta: dict, spec) -> bool:
+    """Whether snapshots of a run (a snapshot's or the run's config.json metadata: `task`, `config`) may be
+    recorded on the task `spec`: their own task, or, for a speed-commanded agent, whose cost is not trained on,
+    another version of it (the same env group)."""
+    return meta["task"] == spec.name or (target_speeds(meta.get("config", {})) is not None
+                                         and _env_group(meta["task"]) == spec.env_group)
+
+
 def default_episodes_per_call() -> int:
     """4096 on an accelerator; 128 on the CPU, where large vmapped MJX batches can deadlock in the batched
     Cholesky factorisation (docs/tasks.md "A CPU pitfall": PointGoal1's recording of 1,240 episodes at once hung)."""
@@ -364,8 +372,7 @@ def rollout_snapshots(task, snapshot_dir, *, seed: int = 0, episodes_per_snapsho
     paths = snapshot_paths(snapshot_dir)
     loaded = [load_snapshot(p) for p in paths]
     for (_, meta), p in zip(loaded, paths):
-        other_version = target_speeds(meta.get("config", {})) is not None and _env_group(meta["task"]) == spec.env_group
-        if meta["task"] != spec.name and not other_version:
+        if not may_record_on(meta, spec):
             raise ValueError(f"snapshots in {p.parent} are for {meta['task']!r}, not {spec.name!r} (only a "
                              f"speed-commanded agent's snapshots may record another version of their task)")
         if meta["action_size"] != int(env.action_size):
