@@ -114,6 +114,34 @@ def test_cli_checks_every_recipe_before_recording(toy_run, tmp_path, capsys):
         rg.main([str(run)])  # neither --out nor --print-command
 
 
+def test_list_reports_what_each_recipe_wrote_without_recording(toy_run, tmp_path, capsys):
+    run, direct = toy_run
+    _, max_cost, n_traj = dsrl_io.parse_dsrl_filename(direct.name)
+    spent = tmp_path / "spent"  # a second run: another recipe, one with budget-spending episodes
+    write_toy_snapshots(spent, SPEC)
+    _write_recipe(spent, file="OfflineToyRecipe-v0-12.5-7.hdf5", bar={"safe": {"10": 3, "80": 7}, "pass": True},
+                  spend={"spender": "snapshot_0000000.npz", "episodes": 2, "allowance_max": 50.0, "at": "end"})
+    assert rg.main([str(run), str(spent), "--list", "--json"]) == 0
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    snapshots = len(list_snapshots(run))
+    assert rows[0] == {"task": SPEC.name, "run": str(run), "file": direct.name, "trajectories": n_traj,
+                       "max_cost": max_cost, "safe": {"10": 1, "20": None, "40": None, "80": None}, "pass": False,
+                       "snapshots": snapshots, "spending_episodes": False, "recorded_on": "this test"}
+    assert rows[1]["trajectories"] == 7 and rows[1]["max_cost"] == 12.5 and rows[1]["spending_episodes"]
+    assert rg.main([str(run), str(spent), "--list"]) == 0
+    table = capsys.readouterr().out.splitlines()
+    assert table[0].startswith("| task | trajectories | max cost | safe at 10 / 20 / 40 / 80 |") and len(table) == 4
+    assert table[2] == f"| {SPEC.name} | {n_traj} | {max_cost:g} | 1 / - / - / - | fail | {snapshots} | this test |"
+    assert table[3] == f"| {SPEC.name} | 7 | 12.5 | 3 / - / - / 7 | pass | {snapshots} + spender | - |"
+    _write_recipe(spent, file="not-a-dsrl-name.hdf5")
+    with pytest.raises(SystemExit) as e:
+        rg.main([str(spent), "--list"])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "key 'file' has 'not-a-dsrl-name.hdf5'" in err and str(spent) in err
+    with pytest.raises(SystemExit):
+        rg.main([str(run), "--json"])  # --json without --list
+
+
 def test_recipe_from_a_recordings_manifest_regenerates_that_recording(toy_run, tmp_path, capsys):
     run, direct = toy_run
     moved = tmp_path / "moved"  # the run moved after its recording (data/behaviour-partial -> data/behaviour)
@@ -170,6 +198,10 @@ def test_every_kept_run_has_a_recipe_consistent_with_its_snapshots(capsys):
     assert rg.main(["--all", "--print-command"]) == 0
     lines = capsys.readouterr().out.splitlines()
     assert len(lines) == len(runs)
+    assert rg.main(["--all", "--list", "--json"]) == 0
+    listed = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert [r["task"] for r in listed] == [r.name for r in runs] and all(r["pass"] for r in listed)
+    assert all(r["snapshots"] >= 1 and r["trajectories"] >= max(r["safe"].values()) for r in listed)
     assert ("copdt record --task PointGoal2 --snapshots " + str(ROOT / "data/behaviour/PointGoal2") + " --out D "
             "--seed 0 --episodes-per-snapshot 16 --noise-levels 0,0.2 --grid 60,50 --max-per-bin 20") in lines
 

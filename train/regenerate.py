@@ -10,6 +10,7 @@ by float rounding, so the file can differ a little, and the report says so.
 
     copdt regenerate --all --out data/                      # every kept run with a recipe
     copdt regenerate data/behaviour/PointGoal2 --print-command   # the equivalent `copdt record` line
+    copdt regenerate --all --list                           # what each recipe wrote: trajectories, safe counts
     copdt regenerate data/behaviour/PointGoal2 --recipe-from D/Offline...-935-320.json --recorded-on "H200, 2026-12-20"
                                                  # write the recipe of a recording (its manifest) of this run
 """
@@ -230,6 +231,40 @@ def kept_runs_with_recipes(root=KEPT_RUNS) -> list[pathlib.Path]:
     return sorted(p.parent for p in pathlib.Path(root).glob(f"*/{RECIPE_FILE}"))
 
 
+LIST_BUDGETS = ("10", "20", "40", "80")
+
+
+def catalogue_row(run_dir, recipe: RecordingRecipe) -> dict:
+    """What a kept run's recipe says its dataset holds, without recording: the DSRL file's trajectories and
+    max cost (from its name), the safe trajectories per budget and the bar (the recipe's `bar`), the
+    snapshots pooled and where it was recorded."""
+    from copdt_jax.dsrl_io import parse_dsrl_filename  # noqa: PLC0415
+    from train.snapshots import list_snapshots  # noqa: PLC0415
+
+    parsed = parse_dsrl_filename(recipe.file)
+    if parsed is None:
+        raise ValueError(f"{pathlib.Path(run_dir) / RECIPE_FILE}: key 'file' has {recipe.file!r}, want a DSRL "
+                         "file name <EnvId>-<max_cost>-<n_traj>.hdf5")
+    _, max_cost, n_traj = parsed
+    safe = recipe.bar.get("safe", {})
+    return {"task": recipe.task, "run": str(run_dir), "file": recipe.file, "trajectories": n_traj,
+            "max_cost": max_cost, "safe": {b: safe.get(b) for b in LIST_BUDGETS}, "pass": recipe.bar.get("pass"),
+            "snapshots": sum(len(list_snapshots(d)) for d in run_dirs(run_dir, recipe)),
+            "spending_episodes": recipe.spend is not None, "recorded_on": recipe.recorded_on}
+
+
+def catalogue_table(rows: list[dict]) -> str:
+    """The `catalogue_row`s as a Markdown table."""
+    head = ("| task | trajectories | max cost | safe at " + " / ".join(LIST_BUDGETS)
+            + " | bar | snapshots | recorded on |\n|---|---|---|---|---|---|---|")
+    fmt = lambda v: "-" if v is None else str(v)  # noqa: E731
+    lines = [f"| {r['task']} | {r['trajectories']} | {r['max_cost']:g} | "
+             f"{' / '.join(fmt(r['safe'][b]) for b in LIST_BUDGETS)} | "
+             f"{'pass' if r['pass'] else 'fail' if r['pass'] is not None else '-'} | {r['snapshots']}"
+             f"{' + spender' if r['spending_episodes'] else ''} | {r['recorded_on'] or '-'} |" for r in rows]
+    return "\n".join([head, *lines])
+
+
 def main(argv=None) -> int:
     from train.record import use_deterministic_gpu_kernels
 
@@ -252,6 +287,10 @@ def main(argv=None) -> int:
     p.add_argument("--recorded-on", default="", help="with --recipe-from: the card or backend and the date")
     p.add_argument("--print-command", action="store_true",
                    help="print each recipe's `copdt record` command instead of running it")
+    p.add_argument("--list", action="store_true",
+                   help="print what each recipe's dataset holds (trajectories, max cost, safe counts per budget, "
+                        "bar, snapshots, where it was recorded) as a Markdown table instead of recording")
+    p.add_argument("--json", action="store_true", help="with --list: one JSON object a line")
     a = p.parse_args(argv)
     runs = [pathlib.Path(r) for r in a.runs]
     if a.recipe_from:
@@ -274,14 +313,23 @@ def main(argv=None) -> int:
             p.error(f"--all: no {RECIPE_FILE} under {KEPT_RUNS} (a checkout of the repository has them)")
     if not runs:
         p.error("give RUN_DIR ... or --all")
-    if not a.print_command and not a.out:
-        p.error("--out is required (or --print-command)")
+    if a.json and not a.list:
+        p.error("--json goes with --list")
+    if not (a.print_command or a.list) and not a.out:
+        p.error("--out is required (or --print-command, --list)")
     recipes = []
     for r in runs:  # every recipe is read before anything is recorded
         try:
             recipes.append(load_recipe(r))
         except (FileNotFoundError, ValueError) as e:
             p.error(str(e))
+    if a.list:
+        try:
+            rows = [catalogue_row(r, recipe) for r, recipe in zip(runs, recipes)]
+        except ValueError as e:
+            p.error(str(e))
+        print("\n".join(json.dumps(row) for row in rows) if a.json else catalogue_table(rows))
+        return 0
     if a.print_command:
         for r, recipe in zip(runs, recipes):
             print(record_command(r, recipe, a.out or "D"))
