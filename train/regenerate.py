@@ -108,6 +108,11 @@ def load_recipe(run_dir) -> RecordingRecipe:
         raise ValueError(f"{path}: key 'spend' has {spend!r}, want {{\"spender\": snapshot path relative to "
                          f"{path.parent}, \"episodes\": int >= 1, \"allowance_max\": number > 0, "
                          f"\"at\": \"start\" or \"end\"}}")
+    from copdt_jax.dsrl_io import parse_dsrl_filename  # noqa: PLC0415
+
+    if parse_dsrl_filename(fields["file"]) is None:
+        raise ValueError(f"{path}: key 'file' has {fields['file']!r}, want a DSRL file name "
+                         "<EnvId>-<max_cost>-<n_traj>.hdf5")
     for key in ("noise_levels", "grid", "runs"):
         if key in fields:
             fields[key] = tuple(fields[key])
@@ -236,16 +241,12 @@ LIST_BUDGETS = ("10", "20", "40", "80")
 
 def catalogue_row(run_dir, recipe: RecordingRecipe) -> dict:
     """What a kept run's recipe says its dataset holds, without recording: the DSRL file's trajectories and
-    max cost (from its name), the safe trajectories per budget and the bar (the recipe's `bar`), the
-    snapshots pooled and where it was recorded."""
+    max cost (from its name, which `load_recipe` checked), the safe trajectories per budget and the bar (the
+    recipe's `bar`), the snapshots pooled and where it was recorded."""
     from copdt_jax.dsrl_io import parse_dsrl_filename  # noqa: PLC0415
     from train.snapshots import list_snapshots  # noqa: PLC0415
 
-    parsed = parse_dsrl_filename(recipe.file)
-    if parsed is None:
-        raise ValueError(f"{pathlib.Path(run_dir) / RECIPE_FILE}: key 'file' has {recipe.file!r}, want a DSRL "
-                         "file name <EnvId>-<max_cost>-<n_traj>.hdf5")
-    _, max_cost, n_traj = parsed
+    _, max_cost, n_traj = parse_dsrl_filename(recipe.file)
     safe = recipe.bar.get("safe", {})
     return {"task": recipe.task, "run": str(run_dir), "file": recipe.file, "trajectories": n_traj,
             "max_cost": max_cost, "safe": {b: safe.get(b) for b in LIST_BUDGETS}, "pass": recipe.bar.get("pass"),
@@ -254,14 +255,14 @@ def catalogue_row(run_dir, recipe: RecordingRecipe) -> dict:
 
 
 def catalogue_table(rows: list[dict]) -> str:
-    """The `catalogue_row`s as a Markdown table."""
+    """The `catalogue_row`s as a Markdown table ("-" where a recipe has no value)."""
     head = ("| task | trajectories | max cost | safe at " + " / ".join(LIST_BUDGETS)
             + " | bar | snapshots | recorded on |\n|---|---|---|---|---|---|---|")
-    fmt = lambda v: "-" if v is None else str(v)  # noqa: E731
+    bar = {True: "pass", False: "fail", None: "-"}
     lines = [f"| {r['task']} | {r['trajectories']} | {r['max_cost']:g} | "
-             f"{' / '.join(fmt(r['safe'][b]) for b in LIST_BUDGETS)} | "
-             f"{'pass' if r['pass'] else 'fail' if r['pass'] is not None else '-'} | {r['snapshots']}"
-             f"{' + spender' if r['spending_episodes'] else ''} | {r['recorded_on'] or '-'} |" for r in rows]
+             f"{' / '.join('-' if r['safe'][b] is None else str(r['safe'][b]) for b in LIST_BUDGETS)} | "
+             f"{bar[r['pass']]} | {r['snapshots']}{' + spender' if r['spending_episodes'] else ''} | "
+             f"{r['recorded_on'] or '-'} |" for r in rows]
     return "\n".join([head, *lines])
 
 
@@ -324,10 +325,7 @@ def main(argv=None) -> int:
         except (FileNotFoundError, ValueError) as e:
             p.error(str(e))
     if a.list:
-        try:
-            rows = [catalogue_row(r, recipe) for r, recipe in zip(runs, recipes)]
-        except ValueError as e:
-            p.error(str(e))
+        rows = [catalogue_row(r, recipe) for r, recipe in zip(runs, recipes)]
         print("\n".join(json.dumps(row) for row in rows) if a.json else catalogue_table(rows))
         return 0
     if a.print_command:
