@@ -190,18 +190,18 @@ def test_matmul_precision_applies_to_every_product_of_reset_and_step():
 
 def test_eight_line_search_iterations_give_the_rollout_of_mujocos_fifty():
     """The default ls_iterations=8 changes nothing on Hopper (envs.base.SOLVER_OPTIONS): MJX's line
-    search stops early. docs/tasks.md "Solver settings" lists the other tasks measured (Walker2d is the exception)."""
-    def rollout(ls):
-        env = envs.make("HopperVelocityV1", ls_iterations=ls)
-
-        def run(key):
-            def body(s, k):
-                s = env.step(s, jax.random.uniform(k, (env.action_size,), minval=-1.0, maxval=1.0))
-                return s, s.pipeline_state.qpos
-            return jax.lax.scan(body, env.reset(key), jax.random.split(jax.random.PRNGKey(1), 60))[1]
-        return np.asarray(jax.jit(run)(jax.random.PRNGKey(0)))
-
-    np.testing.assert_array_equal(rollout(8), rollout(50))
+    search stops early. docs/tasks.md "Solver settings" lists the other tasks measured (Walker2d is the exception).
+    Both sides step in a Python loop from one reset state: the default side reuses this module's compiled step
+    (ls_iterations is static, so the other side is one more compilation), and a scanned rollout could differ
+    from a looped one in the last bit."""
+    _, reset, step8 = _compiled("HopperVelocityV1")
+    step50 = _compiled("HopperVelocityV1", ls_iterations=50)[2]
+    actions = jax.random.uniform(jax.random.PRNGKey(1), (60, velocity.ROBOTS["Hopper"].action_size),
+                                 minval=-1.0, maxval=1.0)
+    s8 = s50 = reset(jax.random.PRNGKey(0))
+    for a in actions:
+        s8, s50 = step8(s8, a), step50(s50, a)
+        np.testing.assert_array_equal(np.asarray(s8.pipeline_state.qpos), np.asarray(s50.pipeline_state.qpos))
 
 
 def test_unknown_name_lists_close_matches():

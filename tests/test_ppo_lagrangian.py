@@ -192,18 +192,22 @@ def test_termination_penalty_reaches_the_reward_critic_only_at_terminations():
     """The penalty shapes the reward critic's targets at terminations (falls), never the episode returns;
     on a task that never terminates it changes nothing at all."""
     cfg = dataclasses.replace(TOY, num_updates=2, snapshot_every=2)
-    shaped = dataclasses.replace(cfg, termination_penalty=5.0)
-    run = lambda spec, c: jax.jit(make_train(resolve_task(spec)[1], c))(jax.random.PRNGKey(4))
-    falls = toy_spec(terminate_above=0.6)
-    _, m0, _ = run(falls, cfg)
-    _, m1, _ = run(falls, shaped)
+
+    def compiled(spec):  # the penalty enters the graph as an argument: one compilation serves 0 and 5
+        env = resolve_task(spec)[1]
+        train = jax.jit(lambda key, penalty: make_train(env, dataclasses.replace(cfg, termination_penalty=penalty))(key))
+        return lambda penalty: train(jax.random.PRNGKey(4), jnp.float32(penalty))
+
+    falls = compiled(toy_spec(terminate_above=0.6))
+    _, m0, _ = falls(0.0)
+    _, m1, _ = falls(5.0)
     # the first update's roll-out comes from the same parameters: identical (true) episode statistics
     for k in ("episode/reward", "episode/cost", "episode/count", "rollout/reward_per_step"):
         assert float(m0[k][0, 0]) == float(m1[k][0, 0]), k
     assert float(m0["episode/count"][0, 0]) > 0
     assert float(m1["loss/value_reward"][0, 0]) > float(m0["loss/value_reward"][0, 0]) + 1e-3
-    never = toy_spec()
-    (_, a, _), (_, b, _) = run(never, cfg), run(never, shaped)
+    never = compiled(toy_spec())
+    (_, a, _), (_, b, _) = never(0.0), never(5.0)
     assert all(jax.tree.leaves(jax.tree.map(lambda x, y: bool(jnp.array_equal(x, y)), a, b)))
 
 
