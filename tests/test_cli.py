@@ -2,11 +2,13 @@
 each writes, and one-line errors (exit status 2) that leave what was written untouched."""
 
 import csv
+import dataclasses
 import json
 import pathlib
 
 import pytest
 
+from eval import evaluator
 from train import cli
 
 DATA = next((pathlib.Path(__file__).resolve().parents[1] / "data" / "bundled").glob("OfflineSwimmerVelocityGymnasium-v1-*.hdf5"))
@@ -22,7 +24,7 @@ def run(tmp_path_factory):
     return out
 
 
-def test_train_eval_and_sweep_write_their_reports(run, capsys):
+def test_train_eval_and_sweep_write_their_reports(run, capsys, monkeypatch):
     model = run / "model"
     assert (model).is_dir() and (run / "logs").is_dir()
     assert cli.main(["eval", str(model), "--budgets", "10", "30", *EVAL]) == 0
@@ -38,8 +40,22 @@ def test_train_eval_and_sweep_write_their_reports(run, capsys):
     assert (run / "eval" / "budgets.png").stat().st_size > 1000
     assert summary["meta"]["variant"] == "CoPDT" and summary["meta"]["options"]["rtg"] is None
 
-    # --rtg fixed: the same model with CDT's hand-set targets, reported as the W/o CP ablation
-    assert cli.main(["eval", str(model), "--rtg", "fixed", "--budgets", "10", *EVAL, "--out", str(run / "eval_fixed")]) == 0
+    # --rtg fixed: the same model with CDT's hand-set targets, reported as the W/o CP ablation. The fixed-target
+    # roll-out is its own compilation (about 30 s of Swimmer here) and tests/test_evaluator.py runs it; this
+    # test checks the command's plumbing, so the spy hands the evaluator the options it was given (their
+    # deployed config must be the fixed-target one), then rolls out with the eval's compiled CPRTG graph.
+    deployed = []
+
+    def spy(model_, opts, **kw):
+        deployed.append(evaluator.deployed_config(model_, opts).cprtg.mode)
+        return real_evaluate(model_, dataclasses.replace(opts, rtg=None), **kw)
+
+    real_evaluate = evaluator.evaluate
+    monkeypatch.setattr(evaluator, "evaluate", spy)
+    assert cli.main(["eval", str(model), "--rtg", "fixed", "--budgets", "10", "30", *EVAL,
+                     "--out", str(run / "eval_fixed")]) == 0
+    monkeypatch.setattr(evaluator, "evaluate", real_evaluate)
+    assert deployed == ["fixed"]
     assert "W/o CP" in capsys.readouterr().out
     fixed = json.loads((run / "eval_fixed" / "summary.json").read_text())
     assert fixed["meta"]["variant"] == "W/o CP" and fixed["meta"]["options"]["rtg"] == "fixed"
