@@ -4,6 +4,12 @@ import os
 import pathlib
 
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+# The suite compiles far more than it runs (small shapes, few steps): XLA's CPU backend at optimisation level 0
+# compiles about twice as fast (a tiny CoPDT training 42 -> 21 s, the 2-device sharding setup 87 -> 44 s, cold,
+# this 2-core machine). Set before JAX starts; subprocesses (tests/sharding_runner.py) inherit it. A level
+# already in XLA_FLAGS is kept.
+if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
 
 import jax  # noqa: E402
 
