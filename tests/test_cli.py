@@ -44,13 +44,12 @@ def test_train_eval_and_sweep_write_their_reports(run, capsys, monkeypatch):
     # roll-out is its own compilation (about 30 s of Swimmer here) and tests/test_evaluator.py runs it; this
     # test checks the command's plumbing, so the spy hands the evaluator the options it was given (their
     # deployed config must be the fixed-target one), then rolls out with the eval's compiled CPRTG graph.
-    deployed = []
+    deployed, real_evaluate = [], evaluator.evaluate
 
     def spy(model_, opts, **kw):
         deployed.append(evaluator.deployed_config(model_, opts).cprtg.mode)
         return real_evaluate(model_, dataclasses.replace(opts, rtg=None), **kw)
 
-    real_evaluate = evaluator.evaluate
     monkeypatch.setattr(evaluator, "evaluate", spy)
     assert cli.main(["eval", str(model), "--rtg", "fixed", "--budgets", "10", "30", *EVAL,
                      "--out", str(run / "eval_fixed")]) == 0
