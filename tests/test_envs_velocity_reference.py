@@ -236,7 +236,8 @@ def test_random_episode_statistics_within_reference_spread(robot, workdir):
             lo, hi = min(c[k] for c in cloud), max(c[k] for c in cloud)
             slack = max(0.5 * (hi - lo), 0.05 * max(abs(lo), abs(hi)), floor)
             inside = [lo - slack <= m[k] <= hi + slack for m in mine]
-            print(f"{robot} random episode {e} {k}: ours {[round(m[k], 4) for m in mine]} reference [{lo:.4g}, {hi:.4g}]")
+            print(f"{robot} random episode {e} {k}: ours {[round(m[k], 4) for m in mine]} "
+                  f"reference [{lo:.4g}, {hi:.4g}]")
             if 2 * sum(inside) < len(inside):  # a majority of our 9 copies, or the one run of the others
                 bad[(e, k)] = ([m[k] for m in mine], (lo, hi))
     assert not bad, f"{robot}: ours outside the reference's spread: {bad}"

@@ -195,7 +195,8 @@ def test_termination_penalty_reaches_the_reward_critic_only_at_terminations():
 
     def compiled(spec):  # the penalty enters the graph as an argument: one compilation serves 0 and 5
         env = resolve_task(spec)[1]
-        train = jax.jit(lambda key, penalty: make_train(env, dataclasses.replace(cfg, termination_penalty=penalty))(key))
+        train = jax.jit(lambda key, penalty: make_train(
+            env, dataclasses.replace(cfg, termination_penalty=penalty))(key))
         return lambda penalty: train(jax.random.PRNGKey(4), jnp.float32(penalty))
 
     falls = compiled(toy_spec(terminate_above=0.6))
