@@ -22,6 +22,7 @@ import sys
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
+from copdt_jax import compiled_code  # noqa: E402
 from copdt_jax.checkpoint import CheckpointError  # noqa: E402
 from train.dataset_card import dataset_stats  # noqa: E402
 from train.ppo_config import (add_env_option_argument, add_resume_arguments, field_parser, task_config,  # noqa: E402
@@ -68,6 +69,7 @@ def main(argv=None) -> int:
             p.error(f"--ppo expects FIELD=VALUE with a PPOLagConfig field, got {item!r}: {e}")
     summary = {}
     for name in [t for t in a.tasks.split(",") if t]:
+        compiled_code.release_if_near_limit()  # each task compiles its own training and roll-outs
         task = task_spec_or_exit(p, name, a.env_options)
         runs = [pathlib.Path(a.runs) / task.name / f"seed{seed}" for seed in a.seeds]
         if not a.skip_train:

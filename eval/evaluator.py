@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
-from copdt_jax import bc_safe, sharding
+from copdt_jax import bc_safe, compiled_code, sharding
 from copdt_jax.policy import EpisodeInput, make_policy
 from eval import report
 from eval.rollout import make_batched_rollout, run_in_chunks
@@ -218,6 +218,7 @@ def evaluate(model, opts: EvalOptions = EvalOptions(), report_fn: Callable[[str]
     names = opts.tasks or tuple(t.task for t in model.tasks)
     rows = []
     for name in names:
+        compiled_code.release_if_near_limit()  # one roll-out compiled a task: see copdt_jax.compiled_code
         m = model.task_index(name)
         const = model.tasks[m]
         spec = _task_spec(model, name)
@@ -280,6 +281,7 @@ def evaluate_bc_safe(model, opts: EvalOptions = EvalOptions(), report_fn: Callab
     budgets, mesh = _budgets_and_mesh(opts, mesh)
     rows = []
     for name in opts.tasks or tuple(t.task for t in model.tasks):
+        compiled_code.release_if_near_limit()
         m = model.task_index(name)
         const, spec = model.tasks[m], _task_spec(model, name)
         length = opts.episode_length or spec.episode_length

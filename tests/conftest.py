@@ -20,6 +20,8 @@ jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 import pytest  # noqa: E402
 
+from copdt_jax import compiled_code  # noqa: E402
+
 
 @pytest.fixture(autouse=True)
 def _unchanged_xla_flags(monkeypatch):
@@ -30,6 +32,15 @@ def _unchanged_xla_flags(monkeypatch):
     monkeypatch.setenv("XLA_FLAGS", flags or "")  # records the value (or its absence) to restore afterwards
     if flags is None:
         monkeypatch.delenv("XLA_FLAGS")
+
+
+@pytest.fixture(autouse=True)
+def _compiled_code_below_the_mapping_cap():
+    """A worker compiles hundreds of programs; past Linux's cap on memory mappings the next compilation aborts
+    it (the slow navigation module reached it after 19 tests). Near the cap, drop the compiled code between
+    tests (copdt_jax.compiled_code); what a later test needs loads again from the persistent cache."""
+    yield
+    compiled_code.release_if_near_limit()
 
 
 def pytest_addoption(parser):

@@ -64,7 +64,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from copdt_jax import dsrl_io
+from copdt_jax import compiled_code, dsrl_io
 from eval.report import atomic_write
 from train.bundle import remove_stale_files, round_to_float16, select_trajectories
 from train.record import _STEP_KEYS, dsrl_env_id, grid_filter, make_recording_episode_fn, use_deterministic_gpu_kernels
@@ -443,6 +443,7 @@ def main(argv=None) -> int:
                    help="directory for the rolled-out pools (<task>-<seed>-<episodes>.npz), reused when present")
     a = p.parse_args(argv)
     for task in [t for t in a.tasks.split(",") if t]:
+        compiled_code.release_if_near_limit()  # each task compiles its own roll-out
         n = recording_settings(task, n_episodes=a.episodes)["n_episodes"]
         cache = pathlib.Path(a.pool_cache) / f"{task}-{a.seed}-{n}.npz" if a.pool_cache else None
         record_scripted(task, a.out, a.episodes, a.seed, a.max_per_bin, a.n_traj, grid=a.grid, batch=a.batch,
