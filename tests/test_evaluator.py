@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 import envs
+from copdt_jax import compiled_code
 from copdt_jax.dataset import build_bank
 from copdt_jax.networks import init_params, make_copdt_networks
 from copdt_jax.policy import EpisodeInput, make_policy
@@ -236,3 +237,16 @@ def test_bad_budgets_and_unknown_task(model):
         evaluator.evaluate(model, evaluator.EvalOptions(env_batching="pmap"), report_fn=lambda s: None)
     with pytest.raises(KeyError, match="not in this model"):
         evaluator.evaluate(model, evaluator.EvalOptions(tasks=("PointGoal1",)), report_fn=lambda s: None)
+
+
+def test_compiled_code_released_before_a_task_gives_the_same_episodes(model, monkeypatch):
+    # Near Linux's cap on memory mappings the evaluator drops JAX's compiled code before a task
+    # (copdt_jax.compiled_code): the roll-out then compiles again and must give the same episodes.
+    # Last in the module: the release also drops what the tests above compiled.
+    opts = evaluator.EvalOptions(budgets=(5.0, 20.0), seeds=(0,), episodes=2, episode_length=LENGTH, max_parallel=3)
+    kept = evaluator.evaluate(model, opts, report_fn=lambda s: None)
+    released, release = [], compiled_code.release_if_near_limit
+    monkeypatch.setattr(compiled_code, "release_if_near_limit", lambda: released.append(release(headroom=10**9)))
+    again = evaluator.evaluate(model, opts, report_fn=lambda s: None)
+    assert released == [compiled_code.mapping_count() is not None]  # released wherever /proc tells the count
+    assert again == kept
