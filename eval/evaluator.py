@@ -218,7 +218,7 @@ def evaluate(model, opts: EvalOptions = EvalOptions(), report_fn: Callable[[str]
     names = opts.tasks or tuple(t.task for t in model.tasks)
     rows = []
     for name in names:
-        compiled_code.release_if_near_limit()  # one roll-out compiled a task: see copdt_jax.compiled_code
+        compiled_code.release_if_near_limit()  # each task compiles its own roll-out: see copdt_jax.compiled_code
         m = model.task_index(name)
         const = model.tasks[m]
         spec = _task_spec(model, name)
