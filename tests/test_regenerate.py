@@ -209,7 +209,7 @@ def test_every_kept_run_has_a_recipe_consistent_with_its_snapshots(capsys):
 def test_copdt_regenerate_is_the_module(capsys):
     from train import cli
     assert cli.main(["--no-compile-cache", "regenerate", "--all", "--print-command"]) == 0
-    assert capsys.readouterr().out.count("copdt record --task ") == len(rg.kept_runs_with_recipes()) == 23
+    assert capsys.readouterr().out.count("copdt record --task ") == len(rg.kept_runs_with_recipes()) == 24
 
 
 @pytest.mark.parametrize("flags, expected", [
