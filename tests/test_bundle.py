@@ -112,9 +112,10 @@ def test_bundle_has_one_file_per_task_and_stays_small():
     assert tasks == sorted(TASKS)
     assert sum(f.stat().st_size for f in BUNDLED.iterdir()) < 16 * 2**20
     # Kept behaviour runs (data/behaviour: recorded tasks; data/behaviour-partial: runs kept for pooling):
-    # small parameter files, not datasets -- under 4 MiB a task and 32 MiB in all. The snapshots hold only
-    # the actor and the observation normaliser: about 90 kB each for a 128x128 navigation agent (2.7-3 MB
-    # a 31-snapshot run), 20-30 kB for a 64x64 velocity agent.
+    # small parameter files, not datasets -- under 4 MiB a task and 36 MiB in all. The snapshots hold only
+    # the actor and the observation normaliser: about 90-115 kB each for a 128x128 navigation agent (2.7-4 MB
+    # a 31-36-snapshot run), 20-30 kB for a 64x64 velocity agent. The tree and the GPU wheels travel to the
+    # device tool together, at most 64 MiB a call (docs/datasets.md, "Kept runs and the device tool's limit").
     sizes = {}
     for root in (BEHAVIOUR, BEHAVIOUR.with_name("behaviour-partial")):
         for f in root.rglob("*"):
@@ -122,7 +123,7 @@ def test_bundle_has_one_file_per_task_and_stays_small():
                 task = f.relative_to(root).parts[0]
                 sizes[task] = sizes.get(task, 0) + f.stat().st_size
     assert sizes and max(sizes.values()) < 4 * 2**20, sizes
-    assert sum(sizes.values()) < 32 * 2**20, sizes
+    assert sum(sizes.values()) < 36 * 2**20, sizes
 
 
 @pytest.mark.parametrize("path", _bundled_files(), ids=lambda p: p.name)
@@ -159,9 +160,10 @@ def test_bundled_files_are_valid_dsrl_datasets(path):
 
 
 def _kept_runs():
-    """(task, run directory) of every kept behaviour run: data/behaviour/<task>/ and
-    data/behaviour-partial/<task>/<run>/."""
-    runs = [(d.name, d) for d in sorted(BEHAVIOUR.iterdir()) if d.is_dir()]
+    """(task, run directory) of every kept behaviour run: data/behaviour/<task>/ (or the runs its recipe pools,
+    data/behaviour/PointPush1/<run>/) and data/behaviour-partial/<task>/<run>/."""
+    from train.regenerate import load_recipe, run_dirs
+    runs = [(d.name, r) for d in sorted(BEHAVIOUR.iterdir()) if d.is_dir() for r in run_dirs(d, load_recipe(d))]
     partial = BEHAVIOUR.with_name("behaviour-partial")
     runs += [(t.name, r) for t in sorted(partial.iterdir()) if t.is_dir() for r in sorted(t.iterdir()) if r.is_dir()]
     return runs

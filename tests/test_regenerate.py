@@ -174,8 +174,42 @@ def test_recipe_from_a_recordings_manifest_regenerates_that_recording(toy_run, t
         rg.recipe_from_manifest(manifest, moved, recorded_on="")
     pooled = tmp_path / "pooled.json"
     pooled.write_text(json.dumps({**m, "snapshots": m["snapshots"] + [{**m["snapshots"][0], "dir": "/elsewhere"}]}))
-    with pytest.raises(ValueError, match="pools 2 run directories"):
+    with pytest.raises(ValueError, match="pools 2 run directories .* give as many runs .* not 1"):
         rg.recipe_from_manifest(pooled, moved, recorded_on="")
+
+
+def test_recipe_from_a_pooled_recording_names_each_run_and_regenerates_it(tmp_path, capsys):
+    """A recording that pooled two runs, with budget-spending episodes whose spender is one of the pooled
+    snapshots (PointPush1's layout): the recipe maps each recorded run to its new subdirectory, finds the spender
+    there, and regenerates the same kept trajectories."""
+    from train.record import SpendSwitch
+
+    first, second = write_toy_snapshots(tmp_path / "a", SPEC), write_toy_snapshots(tmp_path / "b", SPEC, n=2)
+    spend = SpendSwitch(first / "snapshot_0000020.npz", episodes=2, allowance_max=5.0, at="start")
+    direct = record(SPEC, [first, second], tmp_path / "direct", card=False, verbose=False, spend=spend, **SETTINGS)
+    manifest = direct.with_suffix(".json")
+    kept = tmp_path / "kept"  # both runs moved under one kept directory, under new names
+    for src, name in ((first, "run1"), (second, "run2")):
+        (kept / name).mkdir(parents=True)
+        for f in src.glob("snapshot_*"):
+            (kept / name / f.name).write_bytes(f.read_bytes())
+    with pytest.raises(ValueError, match=r"pools 2 run directories .* not 1 \(\.\)"):
+        rg.recipe_from_manifest(manifest, kept, recorded_on="")
+    with pytest.raises(ValueError, match="snapshot_0000020.npz .* is not in .*run2"):  # the runs swapped
+        rg.recipe_from_manifest(manifest, kept, recorded_on="", runs=("run2", "run1"))
+    with pytest.raises(SystemExit):
+        rg.main([str(kept), "--list", "--pooled-runs", "run1", "run2"])  # --pooled-runs without --recipe-from
+    assert "--pooled-runs goes with --recipe-from" in capsys.readouterr().err
+    assert rg.main([str(kept), "--recipe-from", str(manifest), "--pooled-runs", "run1", "run2"]) == 0
+    recipe = rg.load_recipe(kept)
+    assert recipe.runs == ("run1", "run2") and recipe.spend == {
+        "spender": "run1/snapshot_0000020.npz", "episodes": 2, "allowance_max": 5.0, "at": "start"}
+    capsys.readouterr()
+    assert rg.main([str(kept), "--list", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["snapshots"] == 5
+    path, report = rg.regenerate(kept, tmp_path / "again", task=SPEC, plot=False, verbose=False)
+    assert report["same_file"] and report["safe"] == recipe.bar["safe"]
+    assert json.loads(manifest.read_text())["kept_returns"] == json.loads(path.with_suffix(".json").read_text())["kept_returns"]
 
 
 # ------------------------------------------------------------------------ the recipes of data/behaviour
@@ -193,7 +227,8 @@ def test_every_kept_run_has_a_recipe_consistent_with_its_snapshots(capsys):
         spending = 0 if recipe.spend is None else recipe.spend["episodes"]  # budget-spending episodes
         if recipe.spend is not None:
             assert recipe.spend_switch(run).spender.is_file(), recipe.spend
-        rolled_out = len(list_snapshots(run)) * len(recipe.noise_levels) * (recipe.episodes_per_snapshot + spending)
+        snapshots = sum(len(list_snapshots(d)) for d in rg.run_dirs(run, recipe))  # PointPush1 pools two runs
+        rolled_out = snapshots * len(recipe.noise_levels) * (recipe.episodes_per_snapshot + spending)
         assert max(recipe.bar["safe"].values()) <= kept <= rolled_out, (recipe.file, rolled_out)
     assert rg.main(["--all", "--print-command"]) == 0
     lines = capsys.readouterr().out.splitlines()
@@ -209,7 +244,7 @@ def test_every_kept_run_has_a_recipe_consistent_with_its_snapshots(capsys):
 def test_copdt_regenerate_is_the_module(capsys):
     from train import cli
     assert cli.main(["--no-compile-cache", "regenerate", "--all", "--print-command"]) == 0
-    assert capsys.readouterr().out.count("copdt record --task ") == len(rg.kept_runs_with_recipes()) == 24
+    assert capsys.readouterr().out.count("copdt record --task ") == len(rg.kept_runs_with_recipes()) == 25
 
 
 @pytest.mark.parametrize("flags, expected", [

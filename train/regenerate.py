@@ -1,7 +1,8 @@
 """Regenerate a kept run's dataset from its recording recipe: `copdt regenerate data/behaviour/PointGoal2 --out D`.
 
 We keep behaviour runs, not the datasets: a run directory (`data/behaviour/<task>/`) holds the snapshots and
-`recording.json`, the recipe of the recording that passed the quality bar. The recipe gives the settings of
+`recording.json`, the recipe of the recording that passed the quality bar (a recording that pooled several runs
+keeps one subdirectory per run beside its recipe, as `data/behaviour/PointPush1/` does). The recipe gives the settings of
 `train.record.record` (seed, roll-outs a snapshot and noise level, noise levels, grid, cells, cost cap, task
 options, budget-spending episodes), the run directories pooled, and what that recording wrote and where (file
 name, quality bar, backend). `regenerate` records with those settings and compares: on the recipe's backend
@@ -13,6 +14,8 @@ by float rounding, so the file can differ a little, and the report says so.
     copdt regenerate --all --list                           # what each recipe wrote: trajectories, safe counts
     copdt regenerate data/behaviour/PointGoal2 --recipe-from D/Offline...-935-320.json --recorded-on "H200, 2026-12-20"
                                                  # write the recipe of a recording (its manifest) of this run
+    copdt regenerate data/behaviour/PointPush1 --recipe-from D/Offline...-869-853.json --recorded-on "H200, ..." \
+        --pooled-runs h200-20261224 h200-20261224-cont     # ... of a recording that pooled two runs
 """
 
 from __future__ import annotations
@@ -125,14 +128,18 @@ def recipe_dict(recipe: RecordingRecipe) -> dict:
     return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
 
 
-def recipe_from_manifest(manifest_path, run_dir, *, recorded_on: str) -> RecordingRecipe:
+def recipe_from_manifest(manifest_path, run_dir, *, recorded_on: str,
+                         runs: tuple[str, ...] = (".",)) -> RecordingRecipe:
     """The recipe of the recording whose manifest (`<stem>.json` beside the HDF5) is `manifest_path`, for the run
     directory `run_dir` that now holds its snapshots.
 
-    The manifest names each snapshot with its SHA-256; every one must be in `run_dir` with that digest (the run
-    may have moved since the recording, the snapshots may not have changed), else a ValueError names the
-    snapshot. A recording that pooled several runs is refused (its recipe lists them in `runs`). `bar` comes
-    from the manifest's kept returns (`stats_from_manifest`, the quality bar of the file).
+    runs: where the recording's pooled run directories now are, relative to `run_dir`, one for each directory
+    the manifest names, in the order the recording took them (`.`: `run_dir` itself, a single run). The
+    manifest names each snapshot with its SHA-256; every one must be in its run's new directory with that
+    digest (the runs may have moved since the recording, the snapshots may not have changed), else a
+    ValueError names the snapshot. The spender of budget-spending episodes is looked for in
+    `run_dir/spender/`, then in the runs. `bar` comes from the manifest's kept returns (`stats_from_manifest`,
+    the quality bar of the file).
     """
     from train.dataset_card import stats_from_manifest  # noqa: PLC0415
     from train.record import file_sha256  # noqa: PLC0415
@@ -147,30 +154,37 @@ def recipe_from_manifest(manifest_path, run_dir, *, recorded_on: str) -> Recordi
     missing = [k for k in need if not isinstance(m, dict) or k not in m]
     if missing:
         raise ValueError(f"{manifest_path}: not a recording manifest (missing {', '.join(missing)})")
-    pooled = sorted({snap.get("dir") for snap in m["snapshots"]})
-    if len(pooled) > 1:  # same file names in several runs: a recipe with several `runs`, written by hand
-        raise ValueError(f"{manifest_path}: the recording pools {len(pooled)} run directories ({', '.join(pooled)}); "
-                         f"--recipe-from takes a recording of one run (write a recipe with several 'runs' by hand)")
+    pooled = list(dict.fromkeys(snap.get("dir") for snap in m["snapshots"]))  # in the recording's order
+    runs = tuple(runs)
+    if len(pooled) != len(runs):
+        raise ValueError(f"{manifest_path}: the recording pools {len(pooled)} run director"
+                         f"{'y' if len(pooled) == 1 else 'ies'} ({', '.join(map(str, pooled))}); give as many "
+                         f"runs (where each is now, relative to {run_dir}), not {len(runs)} ({', '.join(runs)})")
+    new_dir = {old: run_dir / r if r != "." else run_dir for old, r in zip(pooled, runs)}
     for snap in m["snapshots"]:
-        local = run_dir / snap["file"]
+        local = new_dir[snap.get("dir")] / snap["file"]
         if not local.is_file():
-            raise ValueError(f"{manifest_path}: snapshot {snap['file']} (recorded from {snap['dir']}) is not in {run_dir}")
+            raise ValueError(f"{manifest_path}: snapshot {snap['file']} (recorded from {snap['dir']}) is not in "
+                             f"{local.parent}")
         if file_sha256(local) != snap["sha256"]:
             raise ValueError(f"{manifest_path}: {local} differs from the snapshot recorded (SHA-256)")
     spend = m.get("spend")
-    if spend is not None:  # the spender is kept in the run's SPENDER_DIR
-        local = run_dir / SPENDER_DIR / spend["spender"]["file"]
-        if not local.is_file() or file_sha256(local) != spend["spender"]["sha256"]:
-            raise ValueError(f"{manifest_path}: the spender {spend['spender']['file']} (recorded from "
-                             f"{spend['spender']['dir']}) is not in {local.parent} with the SHA-256 recorded")
-        spend = {"spender": f"{SPENDER_DIR}/{local.name}", "episodes": int(spend["episodes"]),
+    if spend is not None:  # the spender is kept in the run's SPENDER_DIR, or is one of the pooled snapshots
+        want = spend["spender"]
+        places = [SPENDER_DIR, *(r for r in runs if r != ".")]
+        found = [f"{d}/{want['file']}" for d in places
+                 if (run_dir / d / want["file"]).is_file() and file_sha256(run_dir / d / want["file"]) == want["sha256"]]
+        if not found:
+            raise ValueError(f"{manifest_path}: the spender {want['file']} (recorded from {want['dir']}) is not in "
+                             f"{', '.join(str(run_dir / d) for d in places)} with the SHA-256 recorded")
+        spend = {"spender": found[0], "episodes": int(spend["episodes"]),
                  "allowance_max": float(spend["allowance_max"]), "at": spend["at"]}
     stats = stats_from_manifest(m)
     return RecordingRecipe(
         task=m["task"], file=m["file"], seed=int(m["seed"]), episodes_per_snapshot=int(m["episodes_per_snapshot"]),
         noise_levels=tuple(float(x) for x in m["noise_levels"]), grid=tuple(int(g) for g in m["grid"]),
         max_per_bin=int(m["max_per_bin"]), cost_max=m["cost_max"], env_options=dict(m["env_options"]),
-        runs=(".",), recorded_on=recorded_on, bar={"safe": stats["safe_count"], "pass": stats["pass"]},
+        runs=runs, recorded_on=recorded_on, bar={"safe": stats["safe_count"], "pass": stats["pass"]},
         software=dict(m.get("software", {})), spend=spend)
 
 
@@ -286,6 +300,9 @@ def main(argv=None) -> int:
                    help="write RUN_DIR's recipe from a recording's manifest (the .json beside its HDF5) of "
                         "RUN_DIR's snapshots, instead of recording")
     p.add_argument("--recorded-on", default="", help="with --recipe-from: the card or backend and the date")
+    p.add_argument("--pooled-runs", nargs="+", metavar="SUBDIR", default=["."],
+                   help="with --recipe-from, for a recording that pooled several runs: where each now is, "
+                        "relative to RUN_DIR, in the recording's order (default: RUN_DIR itself)")
     p.add_argument("--print-command", action="store_true",
                    help="print each recipe's `copdt record` command instead of running it")
     p.add_argument("--list", action="store_true",
@@ -294,6 +311,8 @@ def main(argv=None) -> int:
     p.add_argument("--json", action="store_true", help="with --list: one JSON object a line")
     a = p.parse_args(argv)
     runs = [pathlib.Path(r) for r in a.runs]
+    if a.pooled_runs != ["."] and not a.recipe_from:
+        p.error("--pooled-runs goes with --recipe-from")
     if a.recipe_from:
         if len(runs) != 1 or a.all:
             p.error("--recipe-from: give exactly one RUN_DIR (the run whose snapshots the recording used)")
@@ -301,7 +320,7 @@ def main(argv=None) -> int:
         if target.exists() and not a.overwrite:
             p.error(f"{target} exists (--overwrite replaces it)")
         try:
-            recipe = recipe_from_manifest(a.recipe_from, runs[0], recorded_on=a.recorded_on)
+            recipe = recipe_from_manifest(a.recipe_from, runs[0], recorded_on=a.recorded_on, runs=a.pooled_runs)
         except ValueError as e:
             p.error(str(e))
         from eval.report import atomic_write  # noqa: PLC0415
