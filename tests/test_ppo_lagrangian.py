@@ -188,6 +188,29 @@ def test_make_train_is_pure_and_jittable():
     assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(metrics))
 
 
+def test_rate_signal_moves_the_multiplier_before_any_episode_ends():
+    """1,000-step episodes and two updates of 16 steps: no episode finishes, so the "episodes" signal leaves
+    lambda at 0, while "rate" measures cost per step x 1,000 at every update. With limit 0 and a fresh PID
+    (integral 0, previous error 0) the first update's lambda is (Kp + Ki + Kd) x signal, by hand."""
+    cfg = dataclasses.replace(TOY, num_updates=2, snapshot_every=2, episode_length=1000,
+                              cost_limit_start=0.0, cost_limit_end=0.0)
+    env = toy_spec(episode_length=1000).factory()
+    runs = {s: jax.jit(make_train(env, dataclasses.replace(cfg, lagrangian_signal=s)))(jax.random.PRNGKey(5))[1]
+            for s in ("episodes", "rate")}
+    episodes, rate = ({k: np.asarray(v).reshape(-1) for k, v in m.items()} for m in runs.values())
+    assert episodes["episode/count"].tolist() == [0.0, 0.0] and episodes["lagrangian/lambda"].tolist() == [0.0, 0.0]
+    # the first roll-out comes from the same parameters in both runs
+    assert rate["rollout/cost_per_step"][0] == episodes["rollout/cost_per_step"][0] > 0.1
+    np.testing.assert_allclose(rate["lagrangian/cost_signal"], rate["rollout/cost_per_step"] * 1000, rtol=1e-6)
+    np.testing.assert_allclose(rate["lagrangian/lambda"][0],
+                               (GAINS["kp"] + GAINS["ki"] + GAINS["kd"]) * rate["lagrangian/cost_signal"][0], rtol=1e-5)
+    c1, c2 = rate["lagrangian/cost_signal"]  # second update: P on c2, the integral c1 + c2, D on the rise
+    np.testing.assert_allclose(rate["lagrangian/lambda"][1], GAINS["kp"] * c2 + GAINS["ki"] * (c1 + c2)
+                               + GAINS["kd"] * max(c2 - c1, 0.0), rtol=1e-5)
+    with pytest.raises(ValueError, match="lagrangian_signal must be one of .*'episodes', 'rate'.* got 'steps'"):
+        make_train(env, dataclasses.replace(cfg, lagrangian_signal="steps"))
+
+
 def test_termination_penalty_reaches_the_reward_critic_only_at_terminations():
     """The penalty shapes the reward critic's targets at terminations (falls), never the episode returns;
     on a task that never terminates it changes nothing at all."""

@@ -7,6 +7,7 @@ import dataclasses
 import json
 
 PRESETS = ("cpu", "gpu")
+LAGRANGIAN_SIGNALS = ("episodes", "rate")  # PPOLagConfig.lagrangian_signal
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,6 +42,13 @@ class PPOLagConfig:
     same robot (V0 / V1 / V2: other thresholds). Not combined with Sauté.
     stagger_resets: start envs at random points of their first episode (that episode is not counted), so
     episodes finish in every update rather than all together.
+    lagrangian_signal: what the PID multiplier compares with the cost limit. "episodes" (DSRL / FSRL): the
+    mean cost return of the episodes that finished in the update; an update without one leaves the
+    multiplier as it was, so with 1,000-step episodes and 16-32-step unrolls the constraint waits 31-62
+    updates for its first measurement (and every warm start waits again). "rate": the update's mean cost
+    per env step times episode_length, an estimate of the episode cost return from every step collected
+    (the same quantity on tasks without terminations, such as the navigation tasks), available at every
+    update.
     init_from: path of a policy snapshot to start the actor and observation normaliser from ("" = fresh);
     a plain snapshot may start a Sauté run of the same task (`train.warm_start`). critic_warmup_updates:
     the first N updates train only the critics (the actor stays as initialised; for warm starts).
@@ -89,6 +97,7 @@ class PPOLagConfig:
     schedule_end: float = 0.9
     episode_length: int = 1000
     stagger_resets: bool = True
+    lagrangian_signal: str = "episodes"
     init_from: str = ""
     critic_warmup_updates: int = 0
 

@@ -43,8 +43,9 @@ from eval.report import atomic_write
 
 from train import networks as nets
 from train.lagrangian import PIDState, cost_limit_schedule, pid_init, pid_update
-from train.ppo_config import (PPOLagConfig, changed_env_options, config_from_args, make_arg_parser, policy_env,
-                              resolve_task, saute_budgets, target_speeds, task_config, task_spec_or_exit)
+from train.ppo_config import (LAGRANGIAN_SIGNALS, PPOLagConfig, changed_env_options, config_from_args,
+                              make_arg_parser, policy_env, resolve_task, saute_budgets, target_speeds, task_config,
+                              task_spec_or_exit)
 from train.ppo_losses import PPOBatch, compute_gae, ppo_lagrangian_loss
 from train.pipeline import check_run_dir
 from train.snapshots import list_snapshots, save_snapshot
@@ -132,6 +133,8 @@ def make_trainer(env: Env, config: PPOLagConfig) -> Trainer:
     batch_size = config.num_envs * config.unroll_length
     if batch_size % config.num_minibatches:
         raise ValueError(f"num_envs * unroll_length ({batch_size}) must divide into {config.num_minibatches} minibatches")
+    if config.lagrangian_signal not in LAGRANGIAN_SIGNALS:
+        raise ValueError(f"lagrangian_signal must be one of {LAGRANGIAN_SIGNALS}, got {config.lagrangian_signal!r}")
     saute = saute_budgets(config) is not None
     commanded = target_speeds(config) is not None
     env = policy_env(env, config)
@@ -220,9 +223,13 @@ def make_trainer(env: Env, config: PPOLagConfig) -> Trainer:
         ep_ret = traj.ep_ret.sum() / jnp.maximum(n_eps, 1.0)
         ep_cost = traj.ep_cost.sum() / jnp.maximum(n_eps, 1.0)
         cost_limit = limit_at(ts.update)
-        pid = pid_update(ts.pid, ep_cost, cost_limit, kp=config.pid_kp, ki=config.pid_ki, kd=config.pid_kd,
+        if config.lagrangian_signal == "rate":  # every step's cost, scaled to an episode (PPOLagConfig doc)
+            signal, measured = traj.cost.mean() * config.episode_length, jnp.bool_(True)
+        else:  # the episodes that finished in this update, if any
+            signal, measured = ep_cost, n_eps > 0
+        pid = pid_update(ts.pid, signal, cost_limit, kp=config.pid_kp, ki=config.pid_ki, kd=config.pid_kd,
                          p_smoothing=config.pid_p_smoothing, d_smoothing=config.pid_d_smoothing,
-                         lagrangian_max=config.lagrangian_max, active=(n_eps > 0) & (not saute) & (not commanded))
+                         lagrangian_max=config.lagrangian_max, active=measured & (not saute) & (not commanded))
         ts = ts.replace(pid=pid)
         flat = lambda x: x.reshape((batch_size,) + x.shape[2:])
         data = PPOBatch(nobs=flat(nobs), actions=flat(traj.action), logp=flat(traj.logp), adv_r=flat(adv_r),
@@ -239,6 +246,7 @@ def make_trainer(env: Env, config: PPOLagConfig) -> Trainer:
         metrics = {k: v.mean() for k, v in sgd_metrics.items()}
         metrics.update({"episode/count": n_eps, "episode/reward": ep_ret, "episode/cost": ep_cost,
                         "lagrangian/lambda": pid.lagrangian, "lagrangian/cost_limit": cost_limit,
+                        "lagrangian/cost_signal": signal,
                         "rollout/reward_per_step": traj.reward.mean(), "rollout/cost_per_step": traj.cost.mean()})
         if commanded:
             metrics["rollout/speed_excess_per_step"] = traj.speed_excess.mean()

@@ -172,8 +172,8 @@ def recipe_from_manifest(manifest_path, run_dir, *, recorded_on: str,
     if spend is not None:  # the spender is kept in the run's SPENDER_DIR, or is one of the pooled snapshots
         want = spend["spender"]
         places = [SPENDER_DIR, *(r for r in runs if r != ".")]
-        found = [f"{d}/{want['file']}" for d in places
-                 if (run_dir / d / want["file"]).is_file() and file_sha256(run_dir / d / want["file"]) == want["sha256"]]
+        found = [f"{d}/{want['file']}" for d in places if (run_dir / d / want["file"]).is_file()
+                 and file_sha256(run_dir / d / want["file"]) == want["sha256"]]
         if not found:
             raise ValueError(f"{manifest_path}: the spender {want['file']} (recorded from {want['dir']}) is not in "
                              f"{', '.join(str(run_dir / d) for d in places)} with the SHA-256 recorded")
