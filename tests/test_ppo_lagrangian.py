@@ -237,9 +237,12 @@ def test_termination_penalty_reaches_the_reward_critic_only_at_terminations():
 
 def test_config_cli_overrides_and_presets():
     args = make_arg_parser().parse_args(["--task", "X", "--out-dir", "o", "--num-envs", "64",
-                                         "--hidden-sizes", "8,8", "--stagger-resets", "false"])
+                                         "--hidden-sizes", "8,8", "--stagger-resets", "false",
+                                         "--lagrangian-signal", "rate"])
     cfg = config_from_args(args, TOY)
-    assert (cfg.num_envs, cfg.hidden_sizes, cfg.stagger_resets) == (64, (8, 8), False)
+    assert (cfg.num_envs, cfg.hidden_sizes, cfg.stagger_resets, cfg.lagrangian_signal) == (64, (8, 8), False, "rate")
+    with pytest.raises(SystemExit):  # not a signal the multiplier knows
+        make_arg_parser().parse_args(["--task", "X", "--out-dir", "o", "--lagrangian-signal", "steps"])
     assert cfg.num_updates == TOY.num_updates
     gpu = task_config(toy_spec(episode_length=500), "gpu")
     assert gpu.num_envs >= 1024 and gpu.episode_length == 500

@@ -264,6 +264,7 @@ def make_arg_parser() -> argparse.ArgumentParser:
         parse = field_parser(f.name)
         shown = ",".join(map(str, f.default)) if kind is tuple else repr(f.default) if kind is str else f.default
         g.add_argument("--" + f.name.replace("_", "-"), dest=f.name, type=parse, default=None,
+                       choices=LAGRANGIAN_SIGNALS if f.name == "lagrangian_signal" else None,
                        help=f"(class default {shown})")
     return p
 
