@@ -227,7 +227,7 @@ def test_every_kept_run_has_a_recipe_consistent_with_its_snapshots(capsys):
         spending = 0 if recipe.spend is None else recipe.spend["episodes"]  # budget-spending episodes
         if recipe.spend is not None:
             assert recipe.spend_switch(run).spender.is_file(), recipe.spend
-        snapshots = sum(len(list_snapshots(d)) for d in rg.run_dirs(run, recipe))  # PointPush1 pools two runs
+        snapshots = rg.catalogue_row(run, recipe)["snapshots"]  # over every run pooled (PointPush1: two)
         rolled_out = snapshots * len(recipe.noise_levels) * (recipe.episodes_per_snapshot + spending)
         assert max(recipe.bar["safe"].values()) <= kept <= rolled_out, (recipe.file, rolled_out)
     assert rg.main(["--all", "--print-command"]) == 0

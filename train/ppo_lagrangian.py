@@ -223,8 +223,9 @@ def make_trainer(env: Env, config: PPOLagConfig) -> Trainer:
         ep_ret = traj.ep_ret.sum() / jnp.maximum(n_eps, 1.0)
         ep_cost = traj.ep_cost.sum() / jnp.maximum(n_eps, 1.0)
         cost_limit = limit_at(ts.update)
+        cost_per_step = traj.cost.mean()
         if config.lagrangian_signal == "rate":  # every step's cost, scaled to an episode (PPOLagConfig doc)
-            signal, measured = traj.cost.mean() * config.episode_length, jnp.bool_(True)
+            signal, measured = cost_per_step * config.episode_length, jnp.bool_(True)
         else:  # the episodes that finished in this update, if any
             signal, measured = ep_cost, n_eps > 0
         pid = pid_update(ts.pid, signal, cost_limit, kp=config.pid_kp, ki=config.pid_ki, kd=config.pid_kd,
@@ -247,7 +248,7 @@ def make_trainer(env: Env, config: PPOLagConfig) -> Trainer:
         metrics.update({"episode/count": n_eps, "episode/reward": ep_ret, "episode/cost": ep_cost,
                         "lagrangian/lambda": pid.lagrangian, "lagrangian/cost_limit": cost_limit,
                         "lagrangian/cost_signal": signal,
-                        "rollout/reward_per_step": traj.reward.mean(), "rollout/cost_per_step": traj.cost.mean()})
+                        "rollout/reward_per_step": traj.reward.mean(), "rollout/cost_per_step": cost_per_step})
         if commanded:
             metrics["rollout/speed_excess_per_step"] = traj.speed_excess.mean()
         ts = ts.replace(params=params, opt_state=opt_state, norm=norm, env_state=env_state, episodes=acc,

@@ -160,7 +160,7 @@ def recipe_from_manifest(manifest_path, run_dir, *, recorded_on: str,
         raise ValueError(f"{manifest_path}: the recording pools {len(pooled)} run director"
                          f"{'y' if len(pooled) == 1 else 'ies'} ({', '.join(map(str, pooled))}); give as many "
                          f"runs (where each is now, relative to {run_dir}), not {len(runs)} ({', '.join(runs)})")
-    new_dir = {old: run_dir / r if r != "." else run_dir for old, r in zip(pooled, runs)}
+    new_dir = dict(zip(pooled, resolve_runs(run_dir, runs)))
     for snap in m["snapshots"]:
         local = new_dir[snap.get("dir")] / snap["file"]
         if not local.is_file():
@@ -188,10 +188,15 @@ def recipe_from_manifest(manifest_path, run_dir, *, recorded_on: str,
         software=dict(m.get("software", {})), spend=spend)
 
 
+def resolve_runs(run_dir, runs) -> list[pathlib.Path]:
+    """Run directories given relative to a kept run's directory (`.`: that directory itself)."""
+    base = pathlib.Path(run_dir)
+    return [(base / r) if r != "." else base for r in runs]
+
+
 def run_dirs(run_dir, recipe: RecordingRecipe) -> list[pathlib.Path]:
     """The run directories a recipe pools, resolved against the recipe's directory."""
-    base = pathlib.Path(run_dir)
-    return [(base / r) if r != "." else base for r in recipe.runs]
+    return resolve_runs(run_dir, recipe.runs)
 
 
 def record_command(run_dir, recipe: RecordingRecipe, out: str = "D") -> str:
