@@ -24,6 +24,7 @@ set -u
 source "$(dirname "$0")/deadline.sh"
 OUT=${OUT:-.}
 DEADLINE=${DEADLINE:-540}
+check_deadline device_copdt.sh "$DEADLINE"
 TRAIN_LIMIT=${TRAIN_LIMIT:-$(( DEADLINE - 120 ))}
 DATA=${DATA:-data/bundled}
 REGENERATE=${REGENERATE:-}

@@ -24,6 +24,7 @@ source "$(dirname "$0")/deadline.sh"
 OUT=${OUT:-.}
 TIME_LIMIT=${TIME_LIMIT:-480}
 DEADLINE=${DEADLINE:-570}
+check_deadline device_record.sh "$DEADLINE"
 RUNS=${RUNS:-runs/behaviour}   # where the runs go (a second call on a warm machine can keep the first call's apart)
 DATA=${DATA:-data/gpu}
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false

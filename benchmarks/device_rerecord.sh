@@ -16,6 +16,7 @@ set -u
 source "$(dirname "$0")/deadline.sh"
 OUT=${OUT:-.}
 DEADLINE=${DEADLINE:-560}
+check_deadline device_rerecord.sh "$DEADLINE"
 DEST=/tmp/rerecord
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
 start=$(date +%s)

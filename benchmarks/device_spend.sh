@@ -2,7 +2,7 @@
 # Unconstrained runners, then budget-spending recordings of kept runs with them, in one call on the GPU box
 # (device tool; docs/datasets.md "Behaviour agents", budget-spending episodes; for robots with 0.05 s steps:
 # HalfCheetah, Ant; on Walker2d and Hopper 80 steps are too short to sprint in).
-#   OUT=$OUT TRAIN_LIMIT=330 DEADLINE=590 WARMUP=10 RUNNER_ARGS="--ppo num_envs=2048 --ppo unroll_length=16 \
+#   OUT=$OUT TRAIN_LIMIT=330 DEADLINE=580 WARMUP=10 RUNNER_ARGS="--ppo num_envs=2048 --ppo unroll_length=16 \
 #     --ppo num_minibatches=16 --ppo update_epochs=4 --ppo hidden_sizes=64,64 --ppo num_updates=3000" \
 #     SPEND_ARGS="--spend-episodes 10 --spend-max 120 --spend-at end" bash benchmarks/device_spend.sh \
 #     AntVelocityV1:10:10:RUN_DIR_V1[:INIT] AntVelocityV0:10:10:RUN_DIR_V0:@AntVelocityV1 ...
@@ -27,6 +27,7 @@ source "$(dirname "$0")/deadline.sh"
 OUT=${OUT:-.}
 TRAIN_LIMIT=${TRAIN_LIMIT:-330}
 DEADLINE=${DEADLINE:-570}
+check_deadline device_spend.sh "$DEADLINE"
 RUNNERS=${RUNNERS:-runs/runners}
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
 start=$(date +%s)

@@ -85,3 +85,20 @@ def test_device_copdt_trains_evaluates_and_packs_each_run(tmp_path):
     assert "copdt_runs/s1.log" in names and not [n for n in names if "/checkpoints" in n]
     assert "== s1: --steps-scale 0.001 --set dt.batch_size=8" in out.stdout
     assert "| SwimmerVelocityV1 | 10 | " in out.stdout and "| SwimmerVelocityV1 | 40 | " in out.stdout  # per budget
+
+
+@pytest.mark.parametrize("script, deadline", [
+    ("device_record.sh", "592"), ("device_rerecord.sh", "ten"), ("device_spend.sh", "590"), ("device_copdt.sh", "581"),
+])
+def test_device_scripts_refuse_a_deadline_that_leaves_no_time_to_pack(tmp_path, script, deadline):
+    """With CALL_LIMIT 600 (the device tool's) and PACK_MARGIN 20 a DEADLINE past 580 s is refused before
+    anything starts: the packing after the deadline has to end within the call (benchmarks/deadline.sh)."""
+    env = {"PATH": "/usr/bin:/bin", "OUT": str(tmp_path), "DEADLINE": deadline, "RUNS": str(tmp_path / "runs")}
+    out = subprocess.run(["bash", str(ROOT / "benchmarks" / script), "AntVelocityV1"], cwd=tmp_path,
+                         capture_output=True, text=True, timeout=60, env=env)
+    assert out.returncode == 2, out.stdout + out.stderr
+    assert f"{script}: DEADLINE {deadline} is not a whole number of seconds up to 580" in out.stdout
+    assert list(tmp_path.iterdir()) == []
+    ok = subprocess.run(["bash", "-c", f"source {ROOT / 'benchmarks' / 'deadline.sh'}; check_deadline s 580 && "
+                         "CALL_LIMIT=900 check_deadline s 880 && echo fine"], capture_output=True, text=True, timeout=60)
+    assert ok.stdout.strip() == "fine", ok.stdout + ok.stderr
