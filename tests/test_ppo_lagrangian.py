@@ -43,6 +43,20 @@ def test_pid_update_hand_computed():
     assert float(capped.lagrangian) == 2.0
 
 
+
+def test_pid_init_carries_the_multiplier_over_a_warm_start():
+    """lagrangian_init = 31 with Ki = 0.005 seeds the integral at 6,200, so the multiplier continues from 31:
+    at the limit (e = 0) it stays 31; at e = 20 it is 0.05*20 + 0.005*(6200+20) + 0.1*20 = 34.1."""
+    s = pid_init(31.0, GAINS["ki"])
+    assert float(s.lagrangian) == 31.0 and float(s.integral) == pytest.approx(6200.0)
+    assert float(pid_update(s, 10.0, 10.0, **GAINS).lagrangian) == pytest.approx(31.0, rel=1e-6)
+    assert float(pid_update(s, 30.0, 10.0, **GAINS).lagrangian) == pytest.approx(34.1, rel=1e-6)
+    # Ki = 0: nothing to seed, the value lasts until the first measurement (e = 0: lambda 0)
+    assert float(pid_update(pid_init(31.0, 0.0), 10.0, 10.0, kp=0.05, ki=0.0, kd=0.1).lagrangian) == 0.0
+    assert float(pid_init().integral) == 0.0  # the default: a fresh run, as before
+    with pytest.raises(ValueError, match="lagrangian_init and pid_ki must be >= 0"):
+        pid_init(-1.0, GAINS["ki"])
+
 def test_capped_pid_integral_does_not_wind_up():
     # 50 updates at cost 300 over a limit of 100 with lambda capped at 2: the integral stops at 2 / Ki = 400
     # (uncapped it would reach 50 * 200 = 10,000, lambda 50)
@@ -207,6 +221,11 @@ def test_rate_signal_moves_the_multiplier_before_any_episode_ends():
     c1, c2 = rate["lagrangian/cost_signal"]  # second update: P on c2, the integral c1 + c2, D on the rise
     np.testing.assert_allclose(rate["lagrangian/lambda"][1], GAINS["kp"] * c2 + GAINS["ki"] * (c1 + c2)
                                + GAINS["kd"] * max(c2 - c1, 0.0), rtol=1e-5)
+    # a warm start that takes up a multiplier of 31 (lagrangian_init): the same first roll-out, lambda 31 more
+    seeded = jax.jit(make_train(env, dataclasses.replace(cfg, lagrangian_signal="rate", lagrangian_init=31.0)))(
+        jax.random.PRNGKey(5))[1]
+    np.testing.assert_allclose(np.asarray(seeded["lagrangian/lambda"]).reshape(-1)[0],
+                               31.0 + (GAINS["kp"] + GAINS["ki"] + GAINS["kd"]) * c1, rtol=1e-5)
     with pytest.raises(ValueError, match="lagrangian_signal must be one of .*'episodes', 'rate'.* got 'steps'"):
         make_train(env, dataclasses.replace(cfg, lagrangian_signal="steps"))
 

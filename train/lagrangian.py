@@ -36,9 +36,20 @@ class PIDState:
     measured: jax.Array
 
 
-def pid_init(lagrangian: float = 0.0) -> PIDState:
+def pid_init(lagrangian: float = 0.0, ki: float = 0.0) -> PIDState:
+    """State before any measurement, with the multiplier at `lagrangian` (>= 0).
+
+    With ki > 0 the integral starts at lagrangian / ki, so Ki * integral carries the value on past the first
+    measurement (OmniSafe's PID Lagrangian seeds its integral term with `lagrangian_multiplier_init` alike):
+    a run warm-started from a snapshot can take up the multiplier its source run had reached
+    (`PPOLagConfig.lagrangian_init`) instead of building it up again from 0. With ki = 0 it lasts only until
+    the first measurement.
+    """
+    if lagrangian < 0 or ki < 0:
+        raise ValueError(f"lagrangian_init and pid_ki must be >= 0, got {lagrangian} and {ki}")
     zero = jnp.zeros((), jnp.float32)
-    return PIDState(lagrangian=jnp.asarray(lagrangian, jnp.float32), integral=zero, prev_error=zero,
+    integral = jnp.asarray(lagrangian / ki if ki > 0 else 0.0, jnp.float32)
+    return PIDState(lagrangian=jnp.asarray(lagrangian, jnp.float32), integral=integral, prev_error=zero,
                     cost_p=zero, cost_d=zero, measured=zero)
 
 

@@ -52,6 +52,9 @@ class PPOLagConfig:
     init_from: path of a policy snapshot to start the actor and observation normaliser from ("" = fresh);
     a plain snapshot may start a Sauté run of the same task (`train.warm_start`). critic_warmup_updates:
     the first N updates train only the critics (the actor stays as initialised; for warm starts).
+    lagrangian_init: the multiplier at the start; it seeds the PID integral at lagrangian_init / pid_ki, so
+    a warm start can continue with the multiplier its source run ended with (its metrics.jsonl's
+    `lagrangian/lambda`) instead of 0 (train/lagrangian.py `pid_init`).
     """
 
     num_envs: int = 16

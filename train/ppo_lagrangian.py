@@ -168,7 +168,7 @@ def make_trainer(env: Env, config: PPOLagConfig) -> Trainer:
         zeros = jnp.zeros((config.num_envs,), jnp.float32)
         valid = zeros if config.stagger_resets else jnp.ones_like(zeros)
         return TrainState(params=params, opt_state=tx.init(params), norm=norm,
-                          pid=pid_init(config.lagrangian_init), env_state=env_state,
+                          pid=pid_init(config.lagrangian_init, config.pid_ki), env_state=env_state,
                           episodes=EpisodeAcc(zeros, zeros, valid), key=key, update=jnp.zeros((), jnp.int32))
 
     def env_step(ts: TrainState, carry, unused_t):
