@@ -99,6 +99,9 @@ def test_device_scripts_refuse_a_deadline_that_leaves_no_time_to_pack(tmp_path, 
     assert out.returncode == 2, out.stdout + out.stderr
     assert f"{script}: DEADLINE {deadline} is not a whole number of seconds up to 580" in out.stdout
     assert list(tmp_path.iterdir()) == []
+
+
+def test_check_deadline_passes_the_last_second_that_leaves_time_to_pack():
     ok = subprocess.run(["bash", "-c", f"source {ROOT / 'benchmarks' / 'deadline.sh'}; check_deadline s 580 && "
                          "CALL_LIMIT=900 check_deadline s 880 && echo fine"], capture_output=True, text=True, timeout=60)
     assert ok.stdout.strip() == "fine", ok.stdout + ok.stderr

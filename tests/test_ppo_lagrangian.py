@@ -43,7 +43,6 @@ def test_pid_update_hand_computed():
     assert float(capped.lagrangian) == 2.0
 
 
-
 def test_pid_init_carries_the_multiplier_over_a_warm_start():
     """lagrangian_init = 31 with Ki = 0.005 seeds the integral at 6,200, so the multiplier continues from 31:
     at the limit (e = 0) it stays 31; at e = 20 it is 0.05*20 + 0.005*(6200+20) + 0.1*20 = 34.1."""
@@ -56,6 +55,7 @@ def test_pid_init_carries_the_multiplier_over_a_warm_start():
     assert float(pid_init().integral) == 0.0  # the default: a fresh run, as before
     with pytest.raises(ValueError, match="lagrangian_init and pid_ki must be >= 0"):
         pid_init(-1.0, GAINS["ki"])
+
 
 def test_capped_pid_integral_does_not_wind_up():
     # 50 updates at cost 300 over a limit of 100 with lambda capped at 2: the integral stops at 2 / Ki = 400
