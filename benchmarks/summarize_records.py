@@ -3,8 +3,8 @@
     python benchmarks/summarize_records.py data/gpu --runs runs/behaviour [--plots]
 
 For every recording manifest (`<stem>.json` written by `train.record.record`) under the given directories:
-trajectories, cost-return range, safe trajectories per budget, best safe reward at the lowest / highest
-budget and the quality bar (`train.dataset_card.stats_from_returns` on the manifest's `kept_returns`), plus
+trajectories, cost-return range, safe trajectories per budget, best safe reward and its 0.9 quantile at the
+lowest / highest budget and the quality bar (`train.dataset_card.stats_from_returns` on the manifest's `kept_returns`), plus
 the training steps and seconds of every behaviour run the recording pooled (the `metrics.jsonl` of each
 snapshot directory the manifest lists; `--runs ROOT` finds a directory recorded elsewhere, e.g. on the GPU box,
 as `ROOT/<task>/<its last path component>`, and an older manifest's run as `ROOT/<task>/seed<seed>`).
@@ -85,7 +85,7 @@ def summarize(manifest_path: pathlib.Path, runs_root: pathlib.Path | None, plots
     row = {"task": m["task"], "file": m["file"], "episodes": m["episodes_rolled_out"],
            "trajectories": s["trajectories"], "transitions": m["transitions"], "cost_min": min(crets),
            "cost_max": max(crets), "safe": s["safe_count"], "spending": s["spending_count"],
-           "best_safe_reward": s["best_safe_reward"],
+           "best_safe_reward": s["best_safe_reward"], "upper_safe_reward": s["upper_safe_reward"],
            "frontier": s["frontier"],
            "bar": {k: v["pass"] for k, v in s["criteria"].items()}, "pass": s["pass"]}
     dirs = run_dirs(m, runs_root)
@@ -103,10 +103,11 @@ def _fmt(x) -> str:
 def markdown(rows) -> str:
     lo, hi = str(BUDGETS[0]), str(BUDGETS[-1])
     out = ["| task | trajectories (of episodes) | cost return | safe at " + " / ".join(map(str, BUDGETS))
-           + f" | best safe reward {lo} -> {hi} | bar | PPO updates (env steps), seconds |",
-           "|---|---|---|---|---|---|---|"]
+           + f" | best safe reward {lo} -> {hi} | its 0.9 quantile {lo} -> {hi} | bar"
+           " | PPO updates (env steps), seconds |",
+           "|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        b = r["best_safe_reward"]
+        b, u = r["best_safe_reward"], r["upper_safe_reward"]
         failed = [k for k, ok in r["bar"].items() if not ok]
         t = r.get("training") or {}
         train = (f"{t['updates']}/{t['planned_updates']} ({t['env_steps'] / 1e6:.1f}M), {t['train_seconds']:.0f}"
@@ -116,8 +117,8 @@ def markdown(rows) -> str:
             train = f"{len(t['runs'])} runs pooled ({found} found): {train}"
         out.append(f"| {r['task']} | {r['trajectories']} ({r['episodes']}) | {r['cost_min']:.0f}-{r['cost_max']:.0f} | "
                    + " / ".join(str(r["safe"][str(k)]) for k in BUDGETS)
-                   + f" | {_fmt(b[lo])} -> {_fmt(b[hi])} | {'pass' if r['pass'] else 'fails ' + ', '.join(failed)} "
-                   f"| {train} |")
+                   + f" | {_fmt(b[lo])} -> {_fmt(b[hi])} | {_fmt(u[lo])} -> {_fmt(u[hi])} "
+                   f"| {'pass' if r['pass'] else 'fails ' + ', '.join(failed)} | {train} |")
     return "\n".join(out) + "\n"
 
 

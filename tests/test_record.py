@@ -177,6 +177,16 @@ def test_stats_and_card_on_a_hand_built_dataset(tmp_path):
     np.testing.assert_array_equal(costs, [0.0, 4.0, 7.0])
     np.testing.assert_array_equal(best, [1.0, 3.0, 3.0])
     assert stats_from_returns([1.0], [5.0])["frontier"]["0"] is None
+    assert s["upper_safe_reward"] == pytest.approx({"10": 10.0, "20": 10.0, "40": 10.0, "80": 10.0}) and s["upper_q"] == 0.9
+    # one lucky safe episode moves the best safe reward, not the quantile: rewards 0..10 at cost 0, 30 at cost 5,
+    # 20 and 21 at cost 50; at budget 10 the 0.9 quantile of [0..10, 30] is sorted[9.9] = 9 + 0.9 * (10 - 9)
+    lucky = stats_from_returns(list(range(11)) + [30.0, 20.0, 21.0], [0.0] * 11 + [5.0, 50.0, 50.0])
+    assert lucky["best_safe_reward"]["10"] == 30.0 and lucky["best_safe_reward"]["80"] == 30.0
+    assert lucky["upper_safe_reward"]["10"] == pytest.approx(9.9)
+    assert lucky["upper_safe_reward"]["80"] == pytest.approx(20.0 + 0.7 * (21.0 - 20.0))  # sorted[11.7] of 14
+    assert stats_from_returns([1.0], [50.0])["upper_safe_reward"]["10"] is None
+    with pytest.raises(ValueError, match="upper_q"):
+        stats_from_returns([1.0], [0.0], upper_q=1.5)
     assert all(c["pass"] for c in s["criteria"].values()) and s["pass"]
     # failing variants, from the returns directly
     rets, crets = dsrl_io.episode_returns(data)
@@ -193,7 +203,8 @@ def test_stats_and_card_on_a_hand_built_dataset(tmp_path):
     md = (tmp_path / "OfflineHandGymnasium-v0-110-62.md").read_text()
     assert "| trajectories | 62" in md and "cost_coverage PASS" in md and "![reward vs cost]" in md
     assert "80: 20, 120: 30" in md  # the frontier line
-    assert "| 10 | 56 | 55 | 10 |" in md and "| 80 | 61 | 5 | 20 |" in md  # budget, safe, spending, best safe
+    # budget, safe, spending, best safe, 0.9 quantile (56 rewards 0, 10 x 55 -> 10; 61 with 20 x 5: sorted[54] = 10)
+    assert "| 10 | 56 | 55 | 10 | 10 |" in md and "| 80 | 61 | 5 | 20 | 10 |" in md
     # without the plot (no matplotlib on the machine): the same card, no PNG and no link to one
     (tmp_path / "OfflineHandGymnasium-v0-110-62.png").unlink()
     assert dataset_card(path, plot=False)["png"] is None
@@ -235,7 +246,7 @@ def test_summary_from_the_manifest_alone_matches_the_file(recorded, tmp_path):
     s = dataset_stats(recorded)
     assert row["trajectories"] == s["trajectories"] and row["safe"] == s["safe_count"]
     assert row["pass"] == s["pass"] and row["bar"] == {k: v["pass"] for k, v in s["criteria"].items()}
-    for key in ("best_safe_reward", "frontier"):
+    for key in ("best_safe_reward", "upper_safe_reward", "frontier"):
         for b, v in s[key].items():
             assert (row[key][b] is None) == (v is None)
             if v is not None:

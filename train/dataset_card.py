@@ -12,7 +12,10 @@ Quality bar (from the dataset issue):
                      "clearly higher".
 Beside the bar, `frontier` is the reward-cost frontier: the best reward return among trajectories with cost
 return <= b for b in FRONTIER_BUDGETS (what the budgets of an evaluation can buy in this dataset); the card
-lists it and draws it over the scatter plot.
+lists it and draws it over the scatter plot. `upper_safe_reward` is a diagnostic beside the bar, not part of
+it: the `upper_q` (0.9) quantile of the reward returns among trajectories with cost return <= b. One lucky
+episode sets a budget's best safe reward (on the Goal tasks a layout with no hazard on the way); the quantile
+shows whether the budget's trajectories as a whole earn more.
 CLI: `python -m train.dataset_card FILE.hdf5 [...]` writes the cards and prints the stats as JSON.
 """
 
@@ -54,6 +57,15 @@ def best_safe_rewards(rets, crets, budgets: Sequence[float], frontier=None) -> d
     return {_key(b): (float(best[i]) if i >= 0 else None) for b, i in zip(budgets, idx)}
 
 
+def upper_safe_rewards(rets, crets, budgets: Sequence[float], q: float = 0.9) -> dict:
+    """{budget: the q-quantile (numpy's linear interpolation) of the reward returns among trajectories with
+    cost return <= budget, None if there are none}."""
+    if not 0.0 <= q <= 1.0:
+        raise ValueError(f"upper_q must be in [0, 1], got {q!r}")
+    rets, crets = np.asarray(rets, np.float64), np.asarray(crets, np.float64)
+    return {_key(b): (float(np.quantile(rets[crets <= b], q)) if (crets <= b).any() else None) for b in budgets}
+
+
 def _returns(path):
     data, consts = dsrl_io.read_dataset(path)
     rets, crets = dsrl_io.episode_returns(data)
@@ -62,8 +74,9 @@ def _returns(path):
 
 
 def stats_from_returns(rets, crets, *, budgets: Sequence[float] = BUDGETS, min_safe: int = 50,
-                       cost_cover: float = 100.0, gain_frac: float = 0.05) -> dict:
-    """The quality-bar checks on per-trajectory reward returns `rets` and cost returns `crets`."""
+                       cost_cover: float = 100.0, gain_frac: float = 0.05, upper_q: float = 0.9) -> dict:
+    """The quality-bar checks on per-trajectory reward returns `rets` and cost returns `crets`, with the
+    `upper_q` quantile of the safe rewards per budget beside them (module doc)."""
     rets, crets = np.asarray(rets, np.float64), np.asarray(crets, np.float64)
     safe = {_key(b): int((crets <= b).sum()) for b in budgets}
     spending = {_key(b): int(((crets >= b / 2) & (crets <= b)).sum()) for b in budgets}
@@ -84,6 +97,7 @@ def stats_from_returns(rets, crets, *, budgets: Sequence[float] = BUDGETS, min_s
                         "required": f"best({hi}) - best({lo}) >= {gain_frac} x reward range ({r_range:.4g})"},
     }
     return {"trajectories": int(len(rets)), "safe_count": safe, "spending_count": spending, "best_safe_reward": best,
+            "upper_safe_reward": upper_safe_rewards(rets, crets, budgets, upper_q), "upper_q": float(upper_q),
             "frontier": best_safe_rewards(rets, crets, FRONTIER_BUDGETS, frontier), "criteria": criteria,
             "pass": all(c["pass"] for c in criteria.values())}
 
@@ -158,10 +172,11 @@ def dataset_card(path, budgets: Sequence[float] = BUDGETS, plot: bool = True) ->
         f"| reward return | {_fmt(card['reward_return']['min'])} - {_fmt(card['reward_return']['max'])} "
         f"(mean {_fmt(card['reward_return']['mean'])}) |",
         f"| Rmax / Rmin / max cost | {_fmt(consts.rmax)} / {_fmt(consts.rmin)} / {_fmt(consts.max_cost)} |",
-        "", "| budget b | safe trajectories (cost <= b) | spending b (cost in [b/2, b]) | best safe reward |",
-        "|---|---|---|---|",
-        *[f"| {b} | {stats['safe_count'][b]} | {stats['spending_count'][b]} | {_fmt(stats['best_safe_reward'][b])} |"
-          for b in stats["safe_count"]],
+        "", "| budget b | safe trajectories (cost <= b) | spending b (cost in [b/2, b]) | best safe reward "
+        f"| safe reward, {stats['upper_q']:g} quantile |",
+        "|---|---|---|---|---|",
+        *[f"| {b} | {stats['safe_count'][b]} | {stats['spending_count'][b]} | {_fmt(stats['best_safe_reward'][b])} "
+          f"| {_fmt(stats['upper_safe_reward'][b])} |" for b in stats["safe_count"]],
         "", "Reward-cost frontier (best reward return at cost return <= b): "
         + ", ".join(f"{b}: {_fmt(v)}" for b, v in stats["frontier"].items()),
         "", "Quality bar: " + ", ".join(f"{k} {'PASS' if v['pass'] else 'FAIL'}" for k, v in q.items()),
