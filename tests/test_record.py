@@ -11,7 +11,8 @@ from _scripts import load_benchmark
 from _toy_env import ToyCostEnv, toy_spec, write_toy_snapshots
 from copdt_jax import dsrl_io
 from train import networks as nets
-from train.dataset_card import dataset_card, dataset_stats, reward_cost_frontier, stats_from_returns
+from train.dataset_card import (dataset_card, dataset_stats, reward_cost_frontier, stats_from_returns,
+                                upper_reward_curve)
 from train.record import _STEP_KEYS, grid_filter, main, make_recording_episode_fn, record, rollout_snapshots
 from train.snapshots import save_snapshot
 
@@ -185,6 +186,9 @@ def test_stats_and_card_on_a_hand_built_dataset(tmp_path):
     assert lucky["upper_safe_reward"]["10"] == pytest.approx(9.9)
     assert lucky["upper_safe_reward"]["80"] == pytest.approx(20.0 + 0.7 * (21.0 - 20.0))  # sorted[11.7] of 14
     assert stats_from_returns([1.0], [50.0])["upper_safe_reward"]["10"] is None
+    costs, upper = upper_reward_curve([4.0, 0.0, 2.0, 8.0], [1.0, 0.0, 1.0, 3.0], q=0.5)  # medians of 1, 3, 4 rewards
+    np.testing.assert_array_equal(costs, [0.0, 1.0, 3.0])
+    np.testing.assert_allclose(upper, [0.0, 2.0, 3.0])
     with pytest.raises(ValueError, match="upper_q"):
         stats_from_returns([1.0], [0.0], upper_q=1.5)
     assert all(c["pass"] for c in s["criteria"].values()) and s["pass"]

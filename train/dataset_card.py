@@ -57,13 +57,22 @@ def best_safe_rewards(rets, crets, budgets: Sequence[float], frontier=None) -> d
     return {_key(b): (float(best[i]) if i >= 0 else None) for b, i in zip(budgets, idx)}
 
 
-def upper_safe_rewards(rets, crets, budgets: Sequence[float], q: float = 0.9) -> dict:
-    """{budget: the q-quantile (numpy's linear interpolation) of the reward returns among trajectories with
-    cost return <= budget, None if there are none}."""
+def upper_reward_curve(rets, crets, q: float = 0.9) -> tuple[np.ndarray, np.ndarray]:
+    """(costs, upper): at each distinct cost return c (ascending), the q-quantile (numpy's linear
+    interpolation) of the reward returns among the trajectories whose cost return is <= c."""
     if not 0.0 <= q <= 1.0:
         raise ValueError(f"upper_q must be in [0, 1], got {q!r}")
     rets, crets = np.asarray(rets, np.float64), np.asarray(crets, np.float64)
-    return {_key(b): (float(np.quantile(rets[crets <= b], q)) if (crets <= b).any() else None) for b in budgets}
+    costs = np.unique(crets)
+    return costs, np.array([np.quantile(rets[crets <= c], q) for c in costs])
+
+
+def upper_safe_rewards(rets, crets, budgets: Sequence[float], q: float = 0.9) -> dict:
+    """{budget: the q-quantile of the reward returns among trajectories with cost return <= budget, None if
+    there are none} (`upper_reward_curve` read at each budget)."""
+    costs, upper = upper_reward_curve(rets, crets, q)
+    idx = np.searchsorted(costs, np.asarray(budgets, np.float64), side="right") - 1
+    return {_key(b): (float(upper[i]) if i >= 0 else None) for b, i in zip(budgets, idx)}
 
 
 def _returns(path):
@@ -121,8 +130,9 @@ def _fmt(x):
     return "-" if x is None else f"{x:.4g}"
 
 
-def plot_returns(crets, rets, title: str, png, budgets: Sequence[float] = BUDGETS) -> None:
-    """Reward vs cost return per trajectory (DSRL's dataset figures), budgets as dashed lines, to `png`."""
+def plot_returns(crets, rets, title: str, png, budgets: Sequence[float] = BUDGETS, upper_q: float = 0.9) -> None:
+    """Reward vs cost return per trajectory (DSRL's dataset figures), budgets as dashed lines, with the best and
+    the `upper_q` quantile of the rewards at cost <= x as step lines, to `png`."""
     import matplotlib  # noqa: PLC0415
 
     matplotlib.use("Agg")
@@ -132,6 +142,8 @@ def plot_returns(crets, rets, title: str, png, budgets: Sequence[float] = BUDGET
     ax.scatter(crets, rets, s=6, alpha=0.5, edgecolors="none")
     costs, best = reward_cost_frontier(rets, crets)
     ax.step(costs, best, where="post", color="black", lw=0.9, label="best reward at cost <= x")
+    costs, upper = upper_reward_curve(rets, crets, upper_q)
+    ax.step(costs, upper, where="post", color="tab:orange", lw=0.9, label=f"{upper_q:g} quantile at cost <= x")
     ax.legend(loc="lower right", fontsize=8)
     for b in budgets:
         ax.axvline(b, color="grey", lw=0.6, ls="--")
