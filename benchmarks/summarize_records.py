@@ -4,13 +4,12 @@
 
 For every recording manifest (`<stem>.json` written by `train.record.record`) under the given directories:
 trajectories, cost-return range, safe trajectories per budget, best safe reward and its 0.9 quantile at the
-lowest / highest budget and the quality bar (`train.dataset_card.stats_from_returns` on the manifest's `kept_returns`), plus
-the training steps and seconds of every behaviour run the recording pooled (the `metrics.jsonl` of each
-snapshot directory the manifest lists; `--runs ROOT` finds a directory recorded elsewhere, e.g. on the GPU box,
-as `ROOT/<task>/<its last path component>`, and an older manifest's run as `ROOT/<task>/seed<seed>`).
-`--plots` draws the reward-vs-cost
-scatter `<stem>.png` next to each manifest (a card written with `--no-plot` links none). Prints a Markdown
-table, and the rows as JSON lines with `--json`.
+lowest / highest budget and the quality bar (`train.dataset_card.stats_from_returns` on the manifest's
+`kept_returns`), plus the training steps and seconds of every behaviour run the recording pooled (the
+`metrics.jsonl` of each snapshot directory the manifest lists; `--runs ROOT` finds a directory recorded
+elsewhere, e.g. on the GPU box, as `ROOT/<task>/<its last path component>`, and an older manifest's run as
+`ROOT/<task>/seed<seed>`). `--plots` draws the reward-vs-cost scatter `<stem>.png` next to each manifest (a
+card written with `--no-plot` links none). Prints a Markdown table, and the rows as JSON lines with `--json`.
 """
 
 from __future__ import annotations

@@ -178,7 +178,8 @@ def test_stats_and_card_on_a_hand_built_dataset(tmp_path):
     np.testing.assert_array_equal(costs, [0.0, 4.0, 7.0])
     np.testing.assert_array_equal(best, [1.0, 3.0, 3.0])
     assert stats_from_returns([1.0], [5.0])["frontier"]["0"] is None
-    assert s["upper_safe_reward"] == pytest.approx({"10": 10.0, "20": 10.0, "40": 10.0, "80": 10.0}) and s["upper_q"] == 0.9
+    assert s["upper_q"] == 0.9
+    assert s["upper_safe_reward"] == pytest.approx({"10": 10.0, "20": 10.0, "40": 10.0, "80": 10.0})
     # one lucky safe episode moves the best safe reward, not the quantile: rewards 0..10 at cost 0, 30 at cost 5,
     # 20 and 21 at cost 50; at budget 10 the 0.9 quantile of [0..10, 30] is sorted[9.9] = 9 + 0.9 * (10 - 9)
     lucky = stats_from_returns(list(range(11)) + [30.0, 20.0, 21.0], [0.0] * 11 + [5.0, 50.0, 50.0])

@@ -57,22 +57,34 @@ def best_safe_rewards(rets, crets, budgets: Sequence[float], frontier=None) -> d
     return {_key(b): (float(best[i]) if i >= 0 else None) for b, i in zip(budgets, idx)}
 
 
-def upper_reward_curve(rets, crets, q: float = 0.9) -> tuple[np.ndarray, np.ndarray]:
-    """(costs, upper): at each distinct cost return c (ascending), the q-quantile (numpy's linear
-    interpolation) of the reward returns among the trajectories whose cost return is <= c."""
+def _upper_reward(rets, crets, cost, q: float):
+    """The q-quantile (numpy's linear interpolation) of the reward returns among the trajectories whose cost
+    return is <= cost, None if there are none."""
+    safe = crets <= cost
+    return float(np.quantile(rets[safe], q)) if safe.any() else None
+
+
+def _check_q(q: float) -> float:
     if not 0.0 <= q <= 1.0:
         raise ValueError(f"upper_q must be in [0, 1], got {q!r}")
+    return float(q)
+
+
+def upper_reward_curve(rets, crets, q: float = 0.9) -> tuple[np.ndarray, np.ndarray]:
+    """(costs, upper): at each distinct cost return c (ascending), the q-quantile of the reward returns among the
+    trajectories whose cost return is <= c (for the card's plot)."""
+    q = _check_q(q)
     rets, crets = np.asarray(rets, np.float64), np.asarray(crets, np.float64)
     costs = np.unique(crets)
-    return costs, np.array([np.quantile(rets[crets <= c], q) for c in costs])
+    return costs, np.array([_upper_reward(rets, crets, c, q) for c in costs], np.float64)
 
 
 def upper_safe_rewards(rets, crets, budgets: Sequence[float], q: float = 0.9) -> dict:
     """{budget: the q-quantile of the reward returns among trajectories with cost return <= budget, None if
-    there are none} (`upper_reward_curve` read at each budget)."""
-    costs, upper = upper_reward_curve(rets, crets, q)
-    idx = np.searchsorted(costs, np.asarray(budgets, np.float64), side="right") - 1
-    return {_key(b): (float(upper[i]) if i >= 0 else None) for b, i in zip(budgets, idx)}
+    there are none} (the curve of `upper_reward_curve` at each budget, without the rest of it)."""
+    q = _check_q(q)
+    rets, crets = np.asarray(rets, np.float64), np.asarray(crets, np.float64)
+    return {_key(b): _upper_reward(rets, crets, b, q) for b in budgets}
 
 
 def _returns(path):
