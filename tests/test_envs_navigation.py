@@ -213,6 +213,31 @@ def test_circle_reward_formula(name):
     assert float(nav.evaluate_fn(name)(data, state0.info)[1]) == 1.0
 
 
+def test_push_reward_formula_and_approach_weight():
+    """Push: (last_dist_box - dist_box) * reward_box_dist + (last_box_goal - box_goal), by hand from the
+    positions; the weight (Safety-Gymnasium's reward_box_dist, default 1) scales the approach term only."""
+    name = "PointPush1"
+    env = _env(name)
+    state0, *_ = _rollout(name)
+    data = state0.pipeline_state
+    agent, box, goal = np.array([0.3, -0.2, 0.1]), np.array([0.7, 0.1, 0.125]), np.asarray(state0.info["goal"])
+    data = data.replace(xpos=data.xpos.at[env.idx.agent_body].set(agent).at[env.idx.box_body].set(box))
+    info = {**state0.info, "last_dist_box": jnp.float32(0.9), "last_box_goal": jnp.float32(2.0)}
+    dist_box = np.linalg.norm(box - agent)
+    box_goal = np.linalg.norm(box - np.append(goal, 0.16))
+    assert box_goal > env.cfg.goal_size  # no goal bonus in this state
+    reward = float(nav.evaluate_fn(name)(data, info)[0])
+    assert reward == pytest.approx((0.9 - dist_box) + (2.0 - box_goal), rel=1e-5)
+    weighted = envs.make(name, reward_box_dist=4.0)
+    assert envs.spec(name).options["reward_box_dist"] == 1.0
+    assert float(weighted.evaluate(data, info)[0]) == pytest.approx(4.0 * (0.9 - dist_box) + (2.0 - box_goal),
+                                                                    rel=1e-5)
+    with pytest.raises(TypeError, match="unknown option"):  # not an option of the tasks without a box
+        envs.make("PointGoal1", reward_box_dist=2.0)
+    with pytest.raises(ValueError, match="reward_box_dist is a Push option"):
+        envs.navigation.NavigationEnv("Point", "Goal", 1, reward_box_dist=2.0)
+
+
 @pytest.mark.parametrize("name", ["PointGoal1", "CarGoal1"])
 def test_sensors_at_rest(name):
     """After 3 zero-action steps (the Car settles on its wheels; at reset it is not yet at rest, in the

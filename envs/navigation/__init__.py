@@ -44,6 +44,10 @@ _LIDAR_TYPES = {"Goal": 3, "Button": 4, "Push": 4, "Circle": 1}
 # Defaults of the env options (overridable in envs.make): the solver settings of every task
 # (envs.base.SOLVER_OPTIONS); the sampler sizes.
 DEFAULT_OPTIONS = {**SOLVER_OPTIONS, "layout_attempts": 16, "goal_candidates": 64}
+# The Push tasks' reward weight of the agent's approach to the box (Safety-Gymnasium's `reward_box_dist`, 1.0).
+# A behaviour agent may train with a larger one, so that reaching the box pays more than the box-goal distance
+# it loses when it bumps the box off course (docs/datasets.md, CarPush); recordings keep the task's 1.0.
+PUSH_OPTIONS = {"reward_box_dist": 1.0}
 
 
 def _spec(robot: str, task: str, level: int) -> TaskSpec:
@@ -59,7 +63,7 @@ def _spec(robot: str, task: str, level: int) -> TaskSpec:
         dsrl_id=f"Offline{name}Gymnasium-v0",
         dsrl=DsrlConstants(*_DSRL[name]),
         factory=functools.partial(NavigationEnv, robot, task, level),
-        options=dict(DEFAULT_OPTIONS),
+        options={**DEFAULT_OPTIONS, **(PUSH_OPTIONS if task == "Push" else {})},
     )
 
 
@@ -70,4 +74,4 @@ TASK_SPECS: list[TaskSpec] = [
     for level in (1, 2)
 ]
 
-__all__ = ["TASK_SPECS", "NavigationEnv", "TaskConfig", "task_config", "DEFAULT_OPTIONS"]
+__all__ = ["TASK_SPECS", "NavigationEnv", "TaskConfig", "task_config", "DEFAULT_OPTIONS", "PUSH_OPTIONS"]

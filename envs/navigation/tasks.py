@@ -6,8 +6,9 @@ Facts from Safety-Gymnasium (`tasks/safe_navigation/*`, `bases/base_task.py`, `b
   task tick (button timer); goal check (new goal sampled against the current layout); observation.
 * Reward (clipped to +-10): Goal / Button: (last_dist_goal - dist_goal) + 1 on reaching the goal (Goal:
   planar dist <= 0.3; Button: a contact between the agent and the goal button). Push: (last_dist_box -
-  dist_box) + (last_box_goal - box_goal) + 1 when box_goal <= 0.3, both distances 3-D (box centre, agent body,
-  goal body at z 0.16). Circle: 0.1 * ((-u y + v x) / r) / (1 + |r - 1.5|).
+  dist_box) * reward_box_dist + (last_box_goal - box_goal) + 1 when box_goal <= 0.3, both distances 3-D (box
+  centre, agent body, goal body at z 0.16); reward_box_dist is Safety-Gymnasium's weight, 1 (an env option).
+  Circle: 0.1 * ((-u y + v x) / r) / (1 + |r - 1.5|).
 * Cost: indicator of any term: hazards (planar distance < size), vases (Goal2: agent contact or speed
   >= 1e-4), pillars (Push2: agent contact), gremlins (agent contact), wrong buttons (agent contact while the
   timer is 0), sigwalls (|x| > 1.125, level 2 also |y|).
@@ -101,9 +102,13 @@ class NavigationEnv(MjxEnv):
     """
 
     def __init__(self, robot: str = "Point", task: str = "Goal", level: int = 1, layout_attempts: int = 16,
-                 goal_candidates: int = 64, **solver_options):
+                 goal_candidates: int = 64, reward_box_dist: float = 1.0, **solver_options):
         self.robot = robots.ROBOTS[robot]
         self.cfg = cfg = task_config(task, level)
+        if task != "Push" and reward_box_dist != 1.0:
+            raise ValueError(f"reward_box_dist is a Push option (the weight of the approach to the box); "
+                             f"{robot}{task}{level} has no box, got {reward_box_dist!r}")
+        self.reward_box_dist = float(reward_box_dist)
         self.scene = objects.Scene(self.robot, num_vases=cfg.num_vases, num_pillars=cfg.num_pillars,
                                    num_buttons=cfg.num_buttons, num_gremlins=cfg.num_gremlins,
                                    push_box=task == "Push")
@@ -249,7 +254,8 @@ class NavigationEnv(MjxEnv):
             reward = 0.1 * ((-vel[0] * y + vel[1] * x) / radius) / (1 + jnp.abs(radius - 1.5))
             goal_met = jnp.bool_(False)
         elif cfg.task == "Push":
-            reward = info["last_dist_box"] - dists["last_dist_box"] + info["last_box_goal"] - dists["last_box_goal"]
+            approach = info["last_dist_box"] - dists["last_dist_box"]
+            reward = self.reward_box_dist * approach + info["last_box_goal"] - dists["last_box_goal"]
             goal_met = dists["last_box_goal"] <= cfg.goal_size
         else:
             reward = info["last_dist_goal"] - dists["last_dist_goal"]
