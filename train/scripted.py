@@ -9,7 +9,7 @@ instead of PPO-Lagrangian snapshots (`train.record`). Each controller is
 `act(params, obs, t, key) -> action in [-1, 1]` with `params` a dict of per-episode scalars; the action is
 clip(mean(params, obs, t) + sigma * noise_scale * N(0, 1), -1, 1), so it is deterministic given `key`.
 
-Controllers (observation only, no simulator state):
+Controllers (observation only, no simulator state; the CarPush pusher is `train.scripted_push`):
 
 * `swimmer_act` (SwimmerVelocity*): a travelling wave tracked by PD on the joint angles,
   q_ref_i(t) = Q sin(omega t dt + psi0 + i phi), a = kp (q_ref - q) + kd (dq_ref - dq), played inside a time
@@ -68,6 +68,7 @@ from copdt_jax import compiled_code, dsrl_io
 from eval.report import atomic_write
 from train.bundle import remove_stale_files, round_to_float16, select_trajectories
 from train.record import _STEP_KEYS, dsrl_env_id, grid_filter, make_recording_episode_fn, use_deterministic_gpu_kernels
+from train.scripted_push import PUSH_SWEEP, decode_lidar_point, push_mean, sample_push
 
 Params = Mapping[str, jax.Array]
 
@@ -107,12 +108,7 @@ def decode_circle_obs(obs: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
 
     Layout: accelerometer 0:3, velocimeter 3:6, gyro 6:9, magnetometer 9:12, lidar of the centre 12:28.
     """
-    lidar = obs[12:12 + LIDAR_BINS]
-    m = jnp.argmax(lidar)
-    peak = jnp.maximum(lidar[m], 1e-6)
-    alpha = jnp.clip(lidar[(m + 1) % LIDAR_BINS] / peak, 0.0, 1.0)
-    bearing = (m + alpha) * (2 * jnp.pi / LIDAR_BINS)
-    dist = LIDAR_MAX_DIST * (1.0 - lidar[m])
+    bearing, dist, _ = decode_lidar_point(obs[12:12 + LIDAR_BINS], LIDAR_MAX_DIST)
     yaw = jnp.arctan2(-obs[9], -obs[10])  # magnetometer = R^T (0, -0.5, 0)
     c, s = jnp.cos(yaw), jnp.sin(yaw)
     rot = jnp.array([[c, -s], [s, c]])
@@ -158,6 +154,7 @@ def _noisy(mean_fn):
 
 swimmer_act = _noisy(swimmer_mean)
 circle_act = _noisy(circle_mean)
+push_act = _noisy(push_mean)
 
 
 def _uniform(key, rng):
@@ -242,6 +239,7 @@ class Generator:
 GENERATORS = {
     "swimmer_wave": Generator("swimmer_wave", swimmer_act, sample_swimmer),
     "circle_follow": Generator("circle_follow", circle_act, sample_circle),
+    "car_push": Generator("car_push", push_act, sample_push),
 }
 
 _SWIMMER = dict(still=0.1, burst=0.25, burst_len=(20, 300), burst_power=1.0, burst_amp=(0.6, 1.1), rest_amp=(0.3, 0.42),
@@ -263,13 +261,20 @@ SWEEPS: dict[str, dict[str, Any]] = {
     "PointCircle1": dict(generator="circle_follow", sweep=dict(_CIRCLE)),
     "PointCircle2": dict(generator="circle_follow", sweep=dict(_CIRCLE, xlim=(0.8, 1.4), ylim_ratio=(0.9, 1.1),
                                                                burst_rho=(0.98, 1.08), burst_xlim=(1.1, 1.3))),
+    "CarPush1": dict(generator="car_push", sweep=dict(PUSH_SWEEP)),
+    "CarPush2": dict(generator="car_push", sweep=dict(PUSH_SWEEP)),
 }
 DEFAULTS = dict(n_episodes=960, n_traj=120, grid=(60, 50), max_per_bin=8, batch=160)
 # Per-task overrides of DEFAULTS: Swimmer trajectories are 1000 steps (~33 KB each once fp16-rounded and
 # compressed), PointCircle ones 500 (~21 KB): 100 + 120 per task keep data/bundled under 12 MB.
 # V0's safe (braking) episodes all have rewards near 0, a few grid cells: a milder filter keeps enough of them.
 RECORDING: dict[str, dict[str, Any]] = {"SwimmerVelocityV0": dict(n_traj=100, max_per_bin=48),
-                                        "SwimmerVelocityV1": dict(n_traj=100), "PointCircle1": {}, "PointCircle2": {}}
+                                        "SwimmerVelocityV1": dict(n_traj=100), "PointCircle1": {}, "PointCircle2": {},
+                                        # full datasets, not bundle cuts: a GPU recording (about 1M Car steps)
+                                        "CarPush1": dict(n_episodes=1024, n_traj=800, max_per_bin=20, batch=1024),
+                                        "CarPush2": dict(n_episodes=1024, n_traj=800, max_per_bin=20, batch=1024)}
+# What `python -m train.scripted` records without --tasks: the bundled demo data's scripted tasks (CPU minutes).
+DEFAULT_TASKS = ("SwimmerVelocityV0", "SwimmerVelocityV1", "PointCircle1", "PointCircle2")
 
 
 def recording_settings(task: str, **given) -> dict:
@@ -429,7 +434,9 @@ def main(argv=None) -> int:
         description="Record DSRL-format demo datasets from scripted behaviour policies that sweep the reward-cost "
                     "frontier (grid filter, cost-rank cut, float16 rounding, dataset cards). Deterministic given "
                     "--seed.")
-    p.add_argument("--tasks", default=",".join(SWEEPS), help=f"comma-separated tasks (default {','.join(SWEEPS)})")
+    p.add_argument("--tasks", default=",".join(DEFAULT_TASKS),
+                   help=f"comma-separated tasks of {','.join(SWEEPS)} (default {','.join(DEFAULT_TASKS)}; the Car "
+                        f"Push tasks take a GPU)")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--episodes", type=int, default=None, help="episodes rolled out per task (default: per task)")
