@@ -69,6 +69,7 @@ from eval.report import atomic_write
 from train.bundle import remove_stale_files, round_to_float16, select_trajectories
 from train.record import _STEP_KEYS, dsrl_env_id, grid_filter, make_recording_episode_fn, use_deterministic_gpu_kernels
 from train.scripted_push import PUSH_SWEEP, decode_lidar_point, push_mean, sample_push
+from train.scripted_push import uniform_in as _uniform
 
 Params = Mapping[str, jax.Array]
 
@@ -155,11 +156,6 @@ def _noisy(mean_fn):
 swimmer_act = _noisy(swimmer_mean)
 circle_act = _noisy(circle_mean)
 push_act = _noisy(push_mean)
-
-
-def _uniform(key, rng):
-    lo, hi = rng
-    return jax.random.uniform(key, (), minval=lo, maxval=hi)
 
 
 def sample_swimmer(key: jax.Array, u: jax.Array, sweep: Mapping[str, Any], dt: float, T: int) -> dict:

@@ -97,7 +97,8 @@ def push_mean(params: Mapping[str, jax.Array], obs: jax.Array, t: jax.Array) -> 
     return jnp.clip(jnp.stack([fwd + turn, fwd - turn]), -1.0, 1.0)
 
 
-def _uniform(key, rng):
+def uniform_in(key: jax.Array, rng) -> jax.Array:
+    """A scalar drawn uniformly from rng = (lo, hi)."""
     lo, hi = rng
     return jax.random.uniform(key, (), minval=lo, maxval=hi)
 
@@ -112,11 +113,11 @@ def sample_push(key: jax.Array, u: jax.Array, sweep: Mapping[str, Any], dt: floa
     margin = jnp.where(caution > 0, lo + (hi - lo) * caution, 0.0)
     s_lo, s_hi = sweep["speed"]
     return dict(
-        u=u, margin=margin, speed=s_lo + (s_hi - s_lo) * u, k_avoid=_uniform(ks[0], sweep["k_avoid"]),
-        gain=_uniform(ks[1], sweep["gain"]), stand=_uniform(ks[2], sweep["stand"]),
-        behind=_uniform(ks[3], sweep["behind"]), latk=_uniform(ks[4], sweep["latk"]),
-        ahead=_uniform(ks[5], sweep["ahead"]), latw=_uniform(ks[6], sweep["latw"]),
-        sigma=_uniform(ks[7], sweep["sigma"]), noise_scale=jnp.float32(sweep["noise_scale"]))
+        u=u, margin=margin, speed=s_lo + (s_hi - s_lo) * u, k_avoid=uniform_in(ks[0], sweep["k_avoid"]),
+        gain=uniform_in(ks[1], sweep["gain"]), stand=uniform_in(ks[2], sweep["stand"]),
+        behind=uniform_in(ks[3], sweep["behind"]), latk=uniform_in(ks[4], sweep["latk"]),
+        ahead=uniform_in(ks[5], sweep["ahead"]), latw=uniform_in(ks[6], sweep["latw"]),
+        sigma=uniform_in(ks[7], sweep["sigma"]), noise_scale=jnp.float32(sweep["noise_scale"]))
 
 
 # Gain ranges from a random search of a state-reading version on CarPush1 (docs/datasets.md, 2026-12-25).
@@ -125,4 +126,4 @@ PUSH_SWEEP = dict(margin=(0.3, 0.8), reckless=0.7, speed=(0.3, 1.0), k_avoid=(1.
                   sigma=(0.0, 1.0), noise_scale=0.1)
 
 __all__ = ["PUSH_SWEEP", "decode_lidar_point", "ego_point", "hazard_repulsion", "push_mean", "push_target",
-           "sample_push"]
+           "sample_push", "uniform_in"]
