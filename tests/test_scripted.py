@@ -1,5 +1,8 @@
 """Scripted behaviour policies (train.scripted): observation decoding, determinism, monotone sweeps."""
 
+import json
+import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -94,3 +97,14 @@ def test_circle_radius_sweep_raises_reward_and_cost():
     assert np.all(np.diff(rewards) > 0), rewards
     assert costs[0] == 0 and costs[1] == 0 and costs[2] >= 10, costs  # 200 steps: under half a lap at r = 1.5
     assert trajs[0]["timeouts"][-1] and not trajs[0]["terminals"].any()
+
+
+def test_cli_records_a_dataset_and_its_card_without_the_plot(tmp_path, monkeypatch):
+    monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))  # main() adds its GPU flag; restored after
+    argv = ["--tasks", "PointCircle1", "--out", str(tmp_path), "--episodes", "8", "--n-traj", "8", "--batch", "8",
+            "--no-plot"]
+    assert scripted.main(argv) == 0
+    files = sorted(p.suffix for p in tmp_path.iterdir())
+    assert files == [".hdf5", ".json", ".md"], files  # the card, no scatter plot
+    manifest = json.loads(next(tmp_path.glob("*.json")).read_text())
+    assert manifest["generator"]["name"] == "circle_follow" and manifest["episodes_rolled_out"] == 8

@@ -343,13 +343,15 @@ def sample_params(task, n_episodes: int, seed: int = 0, sweep: Mapping[str, Any]
 def record_scripted(task, out_dir, n_episodes: int | None = None, seed: int = 0, max_per_bin: int | None = None,
                     keep_traj: int | None = None, *, grid: tuple[int, int] | None = None,
                     sweep: Mapping[str, Any] | None = None, batch: int | None = None, overwrite: bool = False,
-                    card: bool = True, verbose: bool = True, pool_cache: str | pathlib.Path | None = None,
-                    frontier_bins: int = 12, safe_budget: float = 10, safe_frac: float = 0.5) -> pathlib.Path:
+                    card: bool = True, plot: bool = True, verbose: bool = True,
+                    pool_cache: str | pathlib.Path | None = None, frontier_bins: int = 12, safe_budget: float = 10,
+                    safe_frac: float = 0.5) -> pathlib.Path:
     """Records one task's scripted dataset (module doc for the steps); returns the HDF5 path.
 
     n_episodes: pool size; max_per_bin / grid: the grid filter; keep_traj: trajectories written
     (`select_trajectories` of the filtered pool, with `frontier_bins`, `safe_budget`, `safe_frac`);
-    sweep: overrides of the task's `SWEEPS` entry; pool_cache: an `.npz` path keeping the rolled-out pool
+    sweep: overrides of the task's `SWEEPS` entry; card / plot: write the dataset card (`<stem>.md`) / its
+    scatter plot (`<stem>.png`, needs matplotlib); pool_cache: an `.npz` path keeping the rolled-out pool
     (reused when it exists, e.g. to re-filter without rolling out again). None: the task's
     `recording_settings`.
     """
@@ -415,7 +417,7 @@ def record_scripted(task, out_dir, n_episodes: int | None = None, seed: int = 0,
     if card:
         from train.dataset_card import dataset_card, dataset_stats  # noqa: PLC0415
 
-        dataset_card(out_path)
+        dataset_card(out_path, plot=plot)
         if verbose:
             print(json.dumps(dataset_stats(out_path)["criteria"], indent=1), flush=True)
     if overwrite:
@@ -442,6 +444,7 @@ def main(argv=None) -> int:
                    help="cost bins,reward bins of the grid filter")
     p.add_argument("--batch", type=int, default=None, help="episodes per device call")
     p.add_argument("--overwrite", action="store_true", help="replace the task's existing files in --out")
+    p.add_argument("--no-plot", action="store_true", help="dataset cards without the scatter plot (no matplotlib)")
     p.add_argument("--pool-cache", default=None,
                    help="directory for the rolled-out pools (<task>-<seed>-<episodes>.npz), reused when present")
     a = p.parse_args(argv)
@@ -450,7 +453,7 @@ def main(argv=None) -> int:
         n = recording_settings(task, n_episodes=a.episodes)["n_episodes"]
         cache = pathlib.Path(a.pool_cache) / f"{task}-{a.seed}-{n}.npz" if a.pool_cache else None
         record_scripted(task, a.out, a.episodes, a.seed, a.max_per_bin, a.n_traj, grid=a.grid, batch=a.batch,
-                        overwrite=a.overwrite, pool_cache=cache)
+                        overwrite=a.overwrite, pool_cache=cache, plot=not a.no_plot)
     return 0
 
 
