@@ -68,7 +68,7 @@ from copdt_jax import compiled_code, dsrl_io
 from eval.report import atomic_write
 from train.bundle import remove_stale_files, round_to_float16, select_trajectories
 from train.record import _STEP_KEYS, dsrl_env_id, grid_filter, make_recording_episode_fn, use_deterministic_gpu_kernels
-from train.scripted_push import PUSH_SWEEP, decode_lidar_point, push_mean, sample_push
+from train.scripted_push import LIDAR_BINS, PUSH_SWEEP, decode_lidar_point, push_mean, sample_push
 from train.scripted_push import uniform_in as _uniform
 
 Params = Mapping[str, jax.Array]
@@ -99,7 +99,7 @@ def swimmer_mean(params: Params, obs: jax.Array, t: jax.Array) -> jax.Array:
 
 
 # --------------------------------------------------------------------------------------------- PointCircle
-LIDAR_BINS, LIDAR_MAX_DIST = 16, 6.0
+LIDAR_MAX_DIST = 6.0  # PointCircle's lidar range (16 bins, LIDAR_BINS)
 POINT_DAMPING_PER_MASS = 0.01 / 0.00518879  # slide-joint damping / body mass (1 / s)
 POINT_FORCE_PER_CTRL = 0.00518879 / 0.3      # ctrl per m/s^2 of thrust (motor gear 0.3, gain 1)
 

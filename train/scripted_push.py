@@ -35,7 +35,7 @@ LIDAR_BINS = 16
 PUSH_LIDAR_DIST = 3.0
 # CarPush observation slices (envs/navigation/tasks.py `_obs`: sensors, then goal / hazard / pillar / box lidars)
 CAR_SENSORS = 24
-GOAL, HAZARD, BOX = (slice(CAR_SENSORS + 16 * i, CAR_SENSORS + 16 * (i + 1)) for i in (0, 1, 3))
+GOAL, HAZARD, BOX = (slice(CAR_SENSORS + LIDAR_BINS * i, CAR_SENSORS + LIDAR_BINS * (i + 1)) for i in (0, 1, 3))
 
 
 def decode_lidar_point(lidar: jax.Array, max_dist: float) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -89,10 +89,9 @@ def push_mean(params: Mapping[str, jax.Array], obs: jax.Array, t: jax.Array) -> 
     target = jnp.where(goal_seen, target, box)
     desired = _unit(target) + params["k_avoid"] * hazard_repulsion(obs[HAZARD], params["margin"])
     err = jnp.arctan2(desired[0], -desired[1])  # forward is the body's -y axis; > 0: turn left
-    err = jnp.where(box_seen, err, 1.0)  # box out of range: turn in place
+    err = jnp.where(box_seen, err, 1.0)  # box out of range: turn in place (|err| >= 0.6, so no drive)
     near = jnp.clip(2.0 * jnp.linalg.norm(target) + 0.3, 0.0, params["speed"])
     fwd = jnp.where(jnp.abs(err) < 0.6, jnp.where(pushing, params["speed"], near), 0.0)
-    fwd = jnp.where(box_seen, fwd, 0.0)
     turn = jnp.clip(params["gain"] * err, -1.0, 1.0)
     return jnp.clip(jnp.stack([fwd + turn, fwd - turn]), -1.0, 1.0)
 
@@ -125,5 +124,5 @@ PUSH_SWEEP = dict(margin=(0.3, 0.8), reckless=0.7, speed=(0.3, 1.0), k_avoid=(1.
                   stand=(0.35, 0.5), behind=(0.15, 0.22), latk=(0.3, 2.5), ahead=(0.15, 0.5), latw=(0.08, 0.16),
                   sigma=(0.0, 1.0), noise_scale=0.1)
 
-__all__ = ["PUSH_SWEEP", "decode_lidar_point", "ego_point", "hazard_repulsion", "push_mean", "push_target",
+__all__ = ["LIDAR_BINS", "PUSH_SWEEP", "decode_lidar_point", "ego_point", "hazard_repulsion", "push_mean", "push_target",
            "sample_push", "uniform_in"]
