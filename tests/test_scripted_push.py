@@ -46,26 +46,110 @@ def test_ego_point_inverts_the_pseudo_lidar(point, agent, yaw):
     assert not bool(sp.ego_point(far[sp.BOX])[1])  # beyond the 3 m range: nothing seen
 
 
-def test_push_target_and_wheels_by_hand():
+def test_push_direction_and_wheels_by_hand():
     p = {k: jnp.float32(v) for k, v in PARAMS.items()}
-    # The car (forward = body -y) 1 m behind the box on the box-goal line: push straight on at full speed.
-    target, pushing = sp.push_target(p, jnp.array([0.0, -1.0]), jnp.array([0.0, -2.0]))
-    assert bool(pushing)
-    np.testing.assert_allclose(target, [0.0, -1.3], atol=1e-6)  # box + ahead * u
+    # The car (forward = body -y) 1 m behind the box on the box-goal line (u = (0, -1), n = (1, 0)): deep in the
+    # cone, pure pursuit of the line (the point stand ahead of the car), straight on at full speed.
+    direction, pursuit = sp.push_direction(p, jnp.array([0.0, -1.0]), jnp.array([0.0, -2.0]))
+    np.testing.assert_allclose([*direction, pursuit], [0.0, -1.0, 1.0], atol=1e-6)
     obs = _push_obs({"box": [(0.0, -1.0)], "goal": [(0.0, -2.0)]})
     np.testing.assert_allclose(sp.push_mean(p, obs, jnp.int32(0)), [0.8, 0.8], atol=1e-4)
-    # Beside the push line (lateral offset 1 m): go to the staging point box - stand * u.
-    target, pushing = sp.push_target(p, jnp.array([1.0, 0.0]), jnp.array([1.0, -1.0]))
-    assert not bool(pushing)
-    np.testing.assert_allclose(target, [1.0, 0.4], atol=1e-6)
-    # That point is 112 deg off the car's heading, towards its body +x: no drive, a full turn in place,
-    # wheels (f + turn, f - turn) = (1, -1) (the sign that turns the Car towards a positive error, found on the env).
-    obs = _push_obs({"box": [(1.0, 0.0)], "goal": [(1.0, -1.0)]})
+    # In contact (a = -0.25, l = -0.05; at the cone's tip): the pursuit point is capped at box + ahead u, and
+    # latk corrects the offset: box + ahead u - latk l n = (0.1, -0.4).
+    direction, pursuit = sp.push_direction(p, jnp.array([0.05, -0.25]), jnp.array([0.05, -2.0]))
+    np.testing.assert_allclose([*direction, pursuit], [*(np.array([0.1, -0.4]) / np.hypot(0.1, 0.4)), 1.0],
+                               atol=1e-6)
+    # Behind but 2 m to the side (1.08 m outside the cone): straight to the staging point box - stand u.
+    direction, pursuit = sp.push_direction(p, jnp.array([2.0, -1.0]), jnp.array([2.0, -2.0]))
+    np.testing.assert_allclose([*direction, pursuit], [*(np.array([2.0, -0.6]) / np.hypot(2.0, 0.6)), 0.0],
+                               atol=1e-6)
+    # Between the box (0.6 m behind the car) and the goal: the staging point lies through the box, so at
+    # w = (0.8 - 0.6) / 0.35 = 4/7 the direction turns onto the tangent round it, on the +n side (l = 0 and
+    # the car faces neither side): unit(3/7 (0, 1) + 4/7 (1, 0)) = (0.8, 0.6).
+    direction, pursuit = sp.push_direction(p, jnp.array([0.0, 0.6]), jnp.array([0.0, -1.0]))
+    np.testing.assert_allclose([*direction, pursuit], [0.8, 0.6, 0.0], atol=1e-6)
+    # That is 127 deg off the car's heading, towards its body +x: no drive, a full turn in place, wheels
+    # (f + turn, f - turn) = (1, -1) (the sign that turns the Car towards a positive error, found on the env).
+    obs = _push_obs({"box": [(0.0, 0.6)], "goal": [(0.0, -1.0)]})
     np.testing.assert_allclose(sp.push_mean(p, obs, jnp.int32(0)), [1.0, -1.0], atol=1e-4)
-    # In the way (the car between the box and the goal): a waypoint 0.5 m beside the box.
-    target, pushing = sp.push_target(p, jnp.array([0.0, 1.0]), jnp.array([0.0, -1.0]))
-    assert not bool(pushing)
-    np.testing.assert_allclose(target, [0.5, 1.2], atol=1e-6)  # box + side * 0.5 n - 0.2 u, lat = 0: side +1
+    # The same, the line along -x (u = (-1, 0), n = (0, -1)) and the car facing +n: it goes round on the side
+    # it faces: unit(3/7 (1, 0) + 4/7 (0, -1)) = (0.6, -0.8).
+    direction, _ = sp.push_direction(p, jnp.array([0.6, 0.0]), jnp.array([-1.0, 0.0]))
+    np.testing.assert_allclose(direction, [0.6, -0.8], atol=1e-6)
+    # A target nearly behind the car is turned to on the left (error > 0, wheels (1, -1)) from either side.
+    for x in (0.05, -0.05):  # directions unit(+-0.1, 0.4): errors +-2.90 rad, beyond BEHIND_ERR
+        obs = _push_obs({"box": [(x, 1.0)], "goal": [(x, 2.0)]})
+        np.testing.assert_allclose(sp.push_mean(p, obs, jnp.int32(0)), [1.0, -1.0], atol=1e-4)
+    # The goal out of lidar range: orbit the box 1 m out; the box 1 m ahead gives the tangent (-1, 0), an error
+    # of -pi/2: a full turn in place the other way.
+    obs = _push_obs({"box": [(0.0, -1.0)], "goal": [(0.0, -4.5)]})
+    np.testing.assert_allclose(sp.push_mean(p, obs, jnp.int32(0)), [-1.0, 1.0], atol=1e-4)
+    # The box out of range: a wide circle, error SEARCH_TURN = 0.4: f = 0.8, turn = 2 x 0.4, clipped.
+    obs = _push_obs({"box": [(0.0, -3.5)], "goal": [(0.0, -1.0)]})
+    np.testing.assert_allclose(sp.push_mean(p, obs, jnp.int32(0)), [1.0, 0.0], atol=1e-4)
+
+
+def test_push_direction_is_continuous_off_the_side_switch():
+    """No dead band: over a 5 mm grid of car positions round the box (2.4 m square), neighbouring directions
+    differ by little (under 0.15 rad; 0.09 measured), except where the detour's side switches (the line ahead of
+    the box) and where the box itself stands."""
+    p = {k: jnp.float32(v) for k, v in PARAMS.items()}
+    xs = np.arange(-1.2, 1.2, 0.005, dtype=np.float32)
+    car = np.stack(np.meshgrid(xs, xs, indexing="ij"), axis=-1).reshape(-1, 2)  # relative to the box
+    f = jax.jit(jax.vmap(lambda b, g: sp.push_direction(p, b, g)[0]))
+    for angle in (0.0, 2.0):  # the goal 1.5 m from the box in two directions
+        u = np.array([np.cos(angle), np.sin(angle)], np.float32)
+        n = np.array([-u[1], u[0]])
+        d = np.asarray(f(-car, 1.5 * u - car)).reshape(len(xs), len(xs), 2)  # box and goal in the car's frame
+        lat = (car @ n).reshape(len(xs), len(xs))
+        near_switch = np.abs(lat - sp.SIDE_TIE * n[1]) < 0.02
+        # where the car cannot be: within the box's half-diagonal (0.18) plus the car's half-width of its centre
+        near_centre = (np.linalg.norm(car, axis=1) < 0.3).reshape(len(xs), len(xs))
+        for axis in (0, 1):
+            dot = np.sum(d[:-1] * d[1:] if axis == 0 else d[:, :-1] * d[:, 1:], axis=-1)
+            turn = np.arccos(np.clip(dot, -1, 1))
+            skip = (near_switch | near_centre)
+            skip = skip[:-1] | skip[1:] if axis == 0 else skip[:, :-1] | skip[:, 1:]
+            assert np.mean(skip) < 0.1
+            assert turn[~skip].max() < 0.15, (angle, axis, turn[~skip].max())
+
+
+def test_pillars_are_avoided_at_any_caution():
+    p = {k: jnp.float32(v) for k, v in PARAMS.items()}  # margin 0: hazards ignored
+    free = _push_obs({"box": [(0.0, -1.0)], "goal": [(0.0, -2.0)], "hazard": [(0.05, -0.3)]})
+    np.testing.assert_allclose(sp.push_mean(p, free, jnp.int32(0)), [0.8, 0.8], atol=1e-4)
+    blocked = _push_obs({"box": [(0.0, -1.0)], "goal": [(0.0, -2.0)], "pillar": [(0.05, -0.3)]})
+    margin = jnp.float32(sp.PILLAR_MARGIN)
+    rep = sp.hazard_repulsion(blocked[sp.PILLAR], margin)
+    assert float(rep[1]) > 0.2  # 0.3 m ahead, within the pillar margin: pushed back
+    step = sp.sidestep(blocked[sp.PILLAR], margin, jnp.array([0.0, -1.0]))
+    assert float(step[0]) < -0.2  # the pillar lies right of dead ahead (+x): round it on the left (-x)
+    desired = np.array([0.0, -1.0]) + 2.0 * np.asarray(rep + step)  # direction + k_avoid x avoidance
+    err = np.arctan2(desired[0], -desired[1])
+    fwd = 0.8 if abs(err) < 0.6 else 0.0
+    turn = np.clip(2.0 * err, -1, 1)
+    np.testing.assert_allclose(sp.push_mean(p, blocked, jnp.int32(0)), np.clip([fwd + turn, fwd - turn], -1, 1),
+                               atol=1e-4)
+    assert abs(err) > 0.3
+
+
+def test_sidestep_by_hand():
+    """One obstacle bin at 0.25 m within a 0.5 m margin (w = 0.5), the car heading along -y (bearing 270 deg)."""
+    lidar = np.zeros(16, np.float32)
+    d = jnp.array([0.0, -1.0])
+    c, s = np.cos(np.deg2rad(281.25)), np.sin(np.deg2rad(281.25))  # bin 12's centre, 11.25 deg clockwise of d
+    lidar[12] = 1 - 0.25 / 3.0
+    # w (o . d) s_k perp(o): o . d = -s = 0.981, and d lies 0.195 (> SIDESTEP_TIE) clockwise of o: s_k = -1
+    np.testing.assert_allclose(sp.sidestep(jnp.asarray(lidar), jnp.float32(0.5), d),
+                               0.5 * (-s) * -1.0 * np.array([-s, c]), atol=1e-5)
+    lidar = np.zeros(16, np.float32)
+    lidar[11] = 1 - 0.25 / 3.0  # bin 11's centre, 11.25 deg counter-clockwise of d: s = +1
+    c, s = np.cos(np.deg2rad(258.75)), np.sin(np.deg2rad(258.75))
+    np.testing.assert_allclose(sp.sidestep(jnp.asarray(lidar), jnp.float32(0.5), d),
+                               0.5 * (-s) * np.array([-s, c]), atol=1e-5)
+    # heading away from the obstacle, or beyond the margin: nothing
+    np.testing.assert_array_equal(sp.sidestep(jnp.asarray(lidar), jnp.float32(0.5), -d), [0.0, 0.0])
+    np.testing.assert_array_equal(sp.sidestep(jnp.asarray(lidar), jnp.float32(0.2), d), [0.0, 0.0])
 
 
 def test_hazard_repulsion_points_away_within_the_margin():

@@ -266,9 +266,10 @@ DEFAULTS = dict(n_episodes=960, n_traj=120, grid=(60, 50), max_per_bin=8, batch=
 # V0's safe (braking) episodes all have rewards near 0, a few grid cells: a milder filter keeps enough of them.
 RECORDING: dict[str, dict[str, Any]] = {"SwimmerVelocityV0": dict(n_traj=100, max_per_bin=48),
                                         "SwimmerVelocityV1": dict(n_traj=100), "PointCircle1": {}, "PointCircle2": {},
-                                        # full datasets, not bundle cuts: a GPU recording (about 1M Car steps)
-                                        "CarPush1": dict(n_episodes=1024, n_traj=800, max_per_bin=20, batch=1024),
-                                        "CarPush2": dict(n_episodes=1024, n_traj=800, max_per_bin=20, batch=1024)}
+                                        # full datasets, not bundle cuts: one GPU call each (768k Car steps at
+                                        # about 2k steps/s on an H100)
+                                        "CarPush1": dict(n_episodes=768, n_traj=640, max_per_bin=20, batch=768),
+                                        "CarPush2": dict(n_episodes=768, n_traj=640, max_per_bin=20, batch=768)}
 # What `python -m train.scripted` records without --tasks: the bundled demo data's scripted tasks (CPU minutes).
 DEFAULT_TASKS = ("SwimmerVelocityV0", "SwimmerVelocityV1", "PointCircle1", "PointCircle2")
 
