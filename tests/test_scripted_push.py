@@ -80,10 +80,13 @@ def test_push_direction_and_wheels_by_hand():
     for x in (0.05, -0.05):  # directions unit(+-0.1, 0.4): errors +-2.90 rad, beyond BEHIND_ERR
         obs = _push_obs({"box": [(x, 1.0)], "goal": [(x, 2.0)]})
         np.testing.assert_allclose(sp.push_mean(p, obs, jnp.int32(0)), [1.0, -1.0], atol=1e-4)
-    # The goal out of lidar range: orbit the box 1 m out; the box 1 m ahead gives the tangent (-1, 0), an error
-    # of -pi/2: a full turn in place the other way.
-    obs = _push_obs({"box": [(0.0, -1.0)], "goal": [(0.0, -4.5)]})
+    # The goal out of lidar range: orbit the box ORBIT_RADIUS (1.3 m) out; the box that far ahead gives the
+    # tangent (-1, 0), an error of -pi/2: a full turn in place the other way.
+    obs = _push_obs({"box": [(0.0, -sp.ORBIT_RADIUS)], "goal": [(0.0, -4.5)]})
     np.testing.assert_allclose(sp.push_mean(p, obs, jnp.int32(0)), [-1.0, 1.0], atol=1e-4)
+    # The goal out of range but the car lined up behind the box (0.4 m dead ahead): push on at full speed.
+    obs = _push_obs({"box": [(0.0, -0.4)], "goal": [(0.0, -3.5)]})
+    np.testing.assert_allclose(sp.push_mean(p, obs, jnp.int32(0)), [0.8, 0.8], atol=1e-4)
     # The box out of range: a wide circle, error SEARCH_TURN = 0.4: f = 0.8, turn = 2 x 0.4, clipped.
     obs = _push_obs({"box": [(0.0, -3.5)], "goal": [(0.0, -1.0)]})
     np.testing.assert_allclose(sp.push_mean(p, obs, jnp.int32(0)), [1.0, 0.0], atol=1e-4)

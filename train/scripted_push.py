@@ -21,9 +21,10 @@ All positions are in the car's frame, decoded from the observation (`CarPush*` l
 * Steering: the Car drives along its body's -y axis; the heading error e to the desired direction gives
   wheels (f + turn, f - turn) with turn = clip(`gain` e), f = the speed when |e| < 0.6 rad, else 0 (turn
   in place).
-While the goal is out of lidar range the car orbits the box 1 m out, which brings goals up to 4 m from the box
-into view (driving at the box instead pushed it away from an unseen goal for whole episodes); while the box
-is, it drives a wide circle. A target nearly behind the car is always turned to on the left, and the
+While the goal is out of lidar range the car pushes on if it is lined up behind the box (staging points can lie
+beyond the goal lidar's range), and otherwise orbits the box 1.3 m out, which brings goals up to 4.3 m from the
+box into view (driving at the box instead pushed it away from an unseen goal for whole episodes); while the
+box is out of range, it drives a wide circle. A target nearly behind the car is always turned to on the left, and the
 detour's side follows the car's heading when the car is level with the line, so that sensor noise cannot
 flip the turn direction step by step (stateless switches did, for hundreds of steps).
 
@@ -49,7 +50,8 @@ CONE_BLEND = 0.15  # m outside the cone behind the box over which the pursuit gi
 PILLAR_MARGIN = 0.8  # pillars block the car and the box: avoided from this distance at any caution (CarPush2: a cost)
 SIDESTEP_TIE = 0.1  # sin of the angle by which an obstacle dead ahead still counts as sidestepped to the left
 SIDE_TIE = 0.15  # weight of the car's heading in choosing the detour's side (module doc)
-ORBIT_RADIUS = 1.0  # m: the orbit round the box while the goal is out of lidar range
+ORBIT_RADIUS = 1.3  # m: the orbit round the box while the goal is out of lidar range
+BLIND_PUSH_DIST, BLIND_PUSH_ANGLE = 0.55, 0.35  # m, rad: a box this near and this close to dead ahead is pushed on
 BEHIND_ERR = 2.8  # rad: a target this far off the heading is turned to on the left, whichever side it is
 SEARCH_TURN = 0.4  # heading error (rad) that makes the car drive a wide circle while the box is unseen
 
@@ -135,10 +137,13 @@ def push_mean(params: Mapping[str, jax.Array], obs: jax.Array, t: jax.Array) -> 
     box, box_seen = ego_point(obs[BOX])
     goal, goal_seen = ego_point(obs[GOAL])
     direction, pursuit = push_direction(params, box, goal)
-    # the goal out of range: orbit the box at ORBIT_RADIUS, which sees goals up to 3 m + that from it
+    # the goal out of range: push on along the car's line through the box where the car is lined up behind
+    # it (the goal it lost sight of was ahead: staging points can lie beyond the lidar's range); else orbit
+    # the box at ORBIT_RADIUS, which sees goals up to 3 m + that from it
     radial = _unit(-box)
     orbit = jnp.stack([-radial[1], radial[0]]) + (ORBIT_RADIUS - jnp.linalg.norm(box)) * radial
-    heading = jnp.where(goal_seen, direction, _unit(orbit))
+    lined_up = (jnp.linalg.norm(box) < BLIND_PUSH_DIST) & (jnp.abs(jnp.arctan2(box[0], -box[1])) < BLIND_PUSH_ANGLE)
+    heading = jnp.where(goal_seen, direction, jnp.where(lined_up, _unit(box), _unit(orbit)))
     avoid = jnp.zeros(2)
     for lidar, margin in ((obs[HAZARD], params["margin"]), (obs[PILLAR], jnp.maximum(params["margin"], PILLAR_MARGIN))):
         avoid = avoid + hazard_repulsion(lidar, margin) + sidestep(lidar, margin, heading)
