@@ -11,6 +11,7 @@ import pytest
 import envs
 from envs.navigation import lidar as lidar_lib
 from train import scripted
+from train.dataset_card import dataset_stats
 
 TASKS = ("SwimmerVelocityV0", "SwimmerVelocityV1", "PointCircle1", "PointCircle2")
 
@@ -101,10 +102,24 @@ def test_circle_radius_sweep_raises_reward_and_cost():
 
 def test_cli_records_a_dataset_and_its_card_without_the_plot(tmp_path, monkeypatch):
     monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))  # main() adds its GPU flag; restored after
-    argv = ["--tasks", "PointCircle1", "--out", str(tmp_path), "--episodes", "8", "--n-traj", "8", "--batch", "8",
-            "--no-plot"]
+    out, pools = tmp_path / "out", tmp_path / "pools"
+    argv = ["--tasks", "PointCircle1", "--out", str(out), "--episodes", "10", "--n-traj", "6", "--batch", "10",
+            "--no-plot", "--pool-cache", str(pools)]
     assert scripted.main(argv) == 0
-    files = sorted(p.suffix for p in tmp_path.iterdir())
+    files = sorted(p.suffix for p in out.iterdir())
     assert files == [".hdf5", ".json", ".md"], files  # the card, no scatter plot
-    manifest = json.loads(next(tmp_path.glob("*.json")).read_text())
-    assert manifest["generator"]["name"] == "circle_follow" and manifest["episodes_rolled_out"] == 8
+    manifest = json.loads(next(out.glob("*.json")).read_text())
+    assert manifest["generator"]["name"] == "circle_follow" and manifest["episodes_rolled_out"] == 10
+    # The written file's bar, predicted from the pool's episode returns alone (benchmarks/bar_from_returns.py)
+    with np.load(pools / "PointCircle1-0-10.npz") as z:
+        cuts = np.cumsum(z["lengths"])[:-1]
+        rets = np.array([r.sum(dtype=np.float64) for r in np.split(z["rewards"], cuts)])
+        crets = np.array([c.sum(dtype=np.float64) for c in np.split(z["costs"], cuts)])
+    pred = scripted.stats_from_pool_returns("PointCircle1", crets, rets, n_traj=6)
+    assert pred["written"] == manifest["kept"]["episode"] and pred["trajectories"] == 6
+    got = dataset_stats(next(out.glob("*.hdf5")))
+    assert pred["safe_count"] == got["safe_count"]
+    for b, best in got["best_safe_reward"].items():
+        assert (best is None) == (pred["best_safe_reward"][b] is None)
+        if best is not None:
+            np.testing.assert_allclose(pred["best_safe_reward"][b], best, rtol=2e-3)  # float16-rounded rewards

@@ -266,10 +266,10 @@ DEFAULTS = dict(n_episodes=960, n_traj=120, grid=(60, 50), max_per_bin=8, batch=
 # V0's safe (braking) episodes all have rewards near 0, a few grid cells: a milder filter keeps enough of them.
 RECORDING: dict[str, dict[str, Any]] = {"SwimmerVelocityV0": dict(n_traj=100, max_per_bin=48),
                                         "SwimmerVelocityV1": dict(n_traj=100), "PointCircle1": {}, "PointCircle2": {},
-                                        # full datasets, not bundle cuts: one GPU call each (768k Car steps at
-                                        # about 2k steps/s on an H100)
-                                        "CarPush1": dict(n_episodes=768, n_traj=640, max_per_bin=20, batch=768),
-                                        "CarPush2": dict(n_episodes=768, n_traj=640, max_per_bin=20, batch=768)}
+                                        # full datasets, not bundle cuts: a GPU recording each, sized to the
+                                        # 2026-12-25 H100 calls (1.35k Car steps/s: 448k / 384k steps in 420-450 s)
+                                        "CarPush1": dict(n_episodes=448, n_traj=400, max_per_bin=20, batch=224),
+                                        "CarPush2": dict(n_episodes=384, n_traj=340, max_per_bin=20, batch=192)}
 # What `python -m train.scripted` records without --tasks: the bundled demo data's scripted tasks (CPU minutes).
 DEFAULT_TASKS = ("SwimmerVelocityV0", "SwimmerVelocityV1", "PointCircle1", "PointCircle2")
 
@@ -341,6 +341,34 @@ def sample_params(task, n_episodes: int, seed: int = 0, sweep: Mapping[str, Any]
     return jax.device_get(jax.vmap(one)(jnp.arange(n_episodes)))
 
 
+def select_episodes(task: str, crets: np.ndarray, rets: np.ndarray, *, grid, max_per_bin: int, keep_traj: int,
+                    seed: int = 0, frontier_bins: int = 12, safe_budget: float = 10,
+                    safe_frac: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """(indices after the grid filter, indices written) of a pool from its episodes' cost / reward returns
+    alone: `record_scripted`'s selection (`grid_filter`, then `select_trajectories`)."""
+    kept = grid_filter(crets, rets, bins=grid, max_per_bin=max_per_bin, seed=seed)
+    if len(kept) == 0:
+        raise ValueError(f"{task}: the grid filter kept no trajectory")
+    final = select_trajectories(crets, rets, kept, keep_traj, frontier_bins=frontier_bins, safe_budget=safe_budget,
+                                safe_frac=safe_frac)
+    return kept, final
+
+
+def stats_from_pool_returns(task: str, crets: np.ndarray, rets: np.ndarray, seed: int = 0, **given) -> dict:
+    """The quality-bar stats (`train.dataset_card.stats_from_returns`) of the file `record_scripted` would
+    write from a pool with these per-episode cost / reward returns (settings: `recording_settings(task,
+    n_episodes=len(crets), **given)`), up to the float16 rounding of the written rewards; with
+    `after_grid_filter` and the episodes `written` added. For pools whose trajectories are not at hand."""
+    from train.dataset_card import stats_from_returns  # noqa: PLC0415
+
+    crets, rets = np.asarray(crets, np.float64), np.asarray(rets, np.float64)
+    st = recording_settings(task, n_episodes=len(crets), **given)
+    kept, final = select_episodes(task, crets, rets, grid=tuple(st["grid"]), max_per_bin=int(st["max_per_bin"]),
+                                  keep_traj=int(st["n_traj"]), seed=seed)
+    return {**stats_from_returns(rets[final], crets[final]), "after_grid_filter": int(len(kept)),
+            "written": final.tolist()}
+
+
 def record_scripted(task, out_dir, n_episodes: int | None = None, seed: int = 0, max_per_bin: int | None = None,
                     keep_traj: int | None = None, *, grid: tuple[int, int] | None = None,
                     sweep: Mapping[str, Any] | None = None, batch: int | None = None, overwrite: bool = False,
@@ -384,11 +412,8 @@ def record_scripted(task, out_dir, n_episodes: int | None = None, seed: int = 0,
                      **{f"param_{k}": v for k, v in params.items()})
     rets = np.array([t["rewards"].sum(dtype=np.float64) for t in trajs])
     crets = np.array([t["costs"].sum(dtype=np.float64) for t in trajs])
-    kept = grid_filter(crets, rets, bins=grid, max_per_bin=max_per_bin, seed=seed)
-    if len(kept) == 0:
-        raise ValueError(f"{spec.name}: the grid filter kept no trajectory")
-    final = select_trajectories(crets, rets, kept, keep_traj, frontier_bins=frontier_bins, safe_budget=safe_budget,
-                                safe_frac=safe_frac)
+    kept, final = select_episodes(spec.name, crets, rets, grid=grid, max_per_bin=max_per_bin, keep_traj=keep_traj,
+                                  seed=seed, frontier_bins=frontier_bins, safe_budget=safe_budget, safe_frac=safe_frac)
     data = {k: np.concatenate([trajs[i][k] for i in final]) for k in _STEP_KEYS}
     data = round_to_float16(data)
     consts = dsrl_io.compute_constants(data, spec.name, spec.env_group, spec.episode_length)
