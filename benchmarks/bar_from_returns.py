@@ -25,8 +25,9 @@ def main(argv=None) -> int:
     for row in (r for r in rows if "per_episode" in r):
         ep = row["per_episode"]
         st = scripted.stats_from_pool_returns(row["task"], ep["cost"], ep["reward"])
-        print(json.dumps({"task": row["task"], "episodes": len(ep["cost"]), "after_grid_filter": st["after_grid_filter"],
-                          "trajectories": st["trajectories"], "criteria": st["criteria"], "pass": st["pass"]}))
+        print(json.dumps({"task": row["task"], "episodes": len(ep["cost"]),
+                          "after_grid_filter": st["after_grid_filter"], "trajectories": st["trajectories"],
+                          "criteria": st["criteria"], "pass": st["pass"]}))
     return 0
 
 

@@ -8,12 +8,12 @@ All positions are in the car's frame, decoded from the observation (`CarPush*` l
 * `decode_lidar_point`: one object's ego position from its lidar group. The pseudo-lidar writes the object's
   reading s = 1 - d / 3 in its bin k and alpha * s in bin k + 1 (alpha the fractional position of its bearing
   in the bin), so bearing = (k + alpha) * 2pi / 16 and d = 3 (1 - s) exactly; nothing is seen beyond 3 m.
-* The push line runs from the box b to the goal g (`push_target`). Inside a cone behind the box the car
+* The push line runs from the box b to the goal g (`push_direction`). Inside a cone behind the box the car
   pursues the line (a point `stand` ahead of it on the line, capped at b + `ahead` u, with a lateral term
-  `latk` that steers the box back onto it), which pushes the box along it. Elsewhere it drives to the staging
-  point b - `stand` u, first sideways out and back past the box while the box is in the way. The regions
-  follow from the car's position alone, without memory, and adjoin without a dead band (a stateless switch
-  with a narrow entry window left cautious cars circling the staging point for whole episodes).
+  `latk` that steers the box back onto it), which pushes the box along it. Elsewhere it heads for the
+  staging point b - `stand` u, turned onto a tangent round the box where that way leads into the box. The
+  direction is continuous in the car's position (the two blend at the cone's edge): stateless switches with
+  narrow windows at their borders left cars flipping between two targets for whole episodes.
 * Hazard avoidance, the cost knob: each hazard lidar bin whose reading puts a hazard nearer than `margin`
   adds a repulsion away from that bin's bearing and, where the car heads into it, a sidestep along its
   tangent, weighted by `k_avoid` (margin 0: no avoidance). Pillars are avoided the same way from
@@ -21,12 +21,12 @@ All positions are in the car's frame, decoded from the observation (`CarPush*` l
 * Steering: the Car drives along its body's -y axis; the heading error e to the desired direction gives
   wheels (f + turn, f - turn) with turn = clip(`gain` e), f = the speed when |e| < 0.6 rad, else 0 (turn
   in place).
-While the goal is out of lidar range the car pushes on if it is lined up behind the box (staging points can lie
-beyond the goal lidar's range), and otherwise orbits the box 1.3 m out, which brings goals up to 4.3 m from the
-box into view (driving at the box instead pushed it away from an unseen goal for whole episodes); while the
-box is out of range, it drives a wide circle. A target nearly behind the car is always turned to on the left, and the
-detour's side follows the car's heading when the car is level with the line, so that sensor noise cannot
-flip the turn direction step by step (stateless switches did, for hundreds of steps).
+While the goal is out of lidar range the car pushes on if it is lined up behind the box (staging points can
+lie beyond the goal lidar's range), and otherwise orbits the box 1.3 m out, which brings goals up to 4.3 m
+from the box into view (driving at the box instead pushed it away from an unseen goal for whole episodes);
+while the box is out of range, it drives a wide circle. A target nearly behind the car is always turned to
+on the left, and the detour's side follows the car's heading when the car is level with the line, so that
+sensor noise cannot flip the turn direction step by step (it did, for hundreds of steps).
 
 `sample_push` draws an episode's parameters at caution level u in [0, 1] (0 cautious): the margin falls from
 `margin` to 0 and the speed rises across `speed` with u, the other gains uniform in their ranges, so cautious
@@ -188,5 +188,5 @@ PUSH_SWEEP = dict(margin=(0.3, 0.8), reckless=0.7, speed=(0.4, 1.0), k_avoid=(1.
                   stand=(0.35, 0.5), behind=(0.15, 0.22), latk=(0.3, 2.5), ahead=(0.15, 0.5), latw=(0.08, 0.16),
                   sigma=(0.0, 1.0), noise_scale=0.1)
 
-__all__ = ["LIDAR_BINS", "PUSH_SWEEP", "decode_lidar_point", "ego_point", "hazard_repulsion", "sidestep", "push_mean", "push_direction",
-           "sample_push", "uniform_in"]
+__all__ = ["LIDAR_BINS", "PUSH_SWEEP", "decode_lidar_point", "ego_point", "hazard_repulsion", "push_direction",
+           "push_mean", "sample_push", "sidestep", "uniform_in"]
