@@ -126,7 +126,7 @@ def test_pillars_are_avoided_at_any_caution():
     rep = sp.hazard_repulsion(blocked[sp.PILLAR], margin)
     assert float(rep[1]) > 0.2  # 0.3 m ahead, within the pillar margin: pushed back
     step = sp.sidestep(blocked[sp.PILLAR], margin, jnp.array([0.0, -1.0]))
-    assert float(step[0]) < -0.2  # the pillar lies right of dead ahead (+x): round it on the left (-x)
+    assert float(step[0]) < -0.2  # the pillar lies left of dead ahead (+x, the car's left): round it on the right (-x)
     desired = np.array([0.0, -1.0]) + 2.0 * np.asarray(rep + step)  # direction + k_avoid x avoidance
     err = np.arctan2(desired[0], -desired[1])
     fwd = 0.8 if abs(err) < 0.6 else 0.0
@@ -140,13 +140,13 @@ def test_sidestep_by_hand():
     """One obstacle bin at 0.25 m within a 0.5 m margin (w = 0.5), the car heading along -y (bearing 270 deg)."""
     lidar = np.zeros(16, np.float32)
     d = jnp.array([0.0, -1.0])
-    c, s = np.cos(np.deg2rad(281.25)), np.sin(np.deg2rad(281.25))  # bin 12's centre, 11.25 deg clockwise of d
+    c, s = np.cos(np.deg2rad(281.25)), np.sin(np.deg2rad(281.25))  # bin 12's centre, 11.25 deg counter-clockwise of d
     lidar[12] = 1 - 0.25 / 3.0
     # w (o . d) s_k perp(o): o . d = -s = 0.981, and d lies 0.195 (> SIDESTEP_TIE) clockwise of o: s_k = -1
     np.testing.assert_allclose(sp.sidestep(jnp.asarray(lidar), jnp.float32(0.5), d),
                                0.5 * (-s) * -1.0 * np.array([-s, c]), atol=1e-5)
     lidar = np.zeros(16, np.float32)
-    lidar[11] = 1 - 0.25 / 3.0  # bin 11's centre, 11.25 deg counter-clockwise of d: s = +1
+    lidar[11] = 1 - 0.25 / 3.0  # bin 11's centre, 11.25 deg clockwise of d: s = +1
     c, s = np.cos(np.deg2rad(258.75)), np.sin(np.deg2rad(258.75))
     np.testing.assert_allclose(sp.sidestep(jnp.asarray(lidar), jnp.float32(0.5), d),
                                0.5 * (-s) * np.array([-s, c]), atol=1e-5)
