@@ -23,18 +23,11 @@ from train import scripted
 def paired_caution(task: str, layouts: int, levels: tuple[float, float], seed: int = 0,
                    episode_length: int | None = None) -> dict:
     """Returns per level: the caution-set parameters and the per-layout reward / cost returns and goals."""
-    cfg = scripted.SWEEPS[task]
-    gen = scripted.GENERATORS[cfg["generator"]]
-    shared = {k: np.asarray(v) for k, v in scripted.sample_params(task, layouts, seed=seed).items()}
+    params = [{k: np.asarray(v) for k, v in scripted.sample_params(task, layouts, seed=seed, level=u).items()}
+              for u in levels]
+    set_by_u = [k for k in params[0] if not np.array_equal(params[0][k], params[1][k])]  # what the level sets
     keys = np.asarray(jax.vmap(lambda e: jax.random.fold_in(jax.random.PRNGKey(seed + 1), e))(np.arange(layouts)))
-    params, set_by_u = [], None
-    for u in levels:
-        at_u = jax.device_get(gen.sample(jax.random.PRNGKey(seed), np.float32(u), cfg["sweep"], 0.0, 0))
-        probe = jax.device_get(gen.sample(jax.random.PRNGKey(seed + 1), np.float32(u), cfg["sweep"], 0.0, 0))
-        # the parameters that the level sets (equal under another key); the others stay the shared draw
-        set_by_u = [k for k in at_u if np.ndim(at_u[k]) == 0 and np.allclose(at_u[k], probe[k])]
-        params.append({k: np.full(layouts, at_u[k], shared[k].dtype) if k in set_by_u else shared[k] for k in shared})
-    both = {k: np.concatenate([p[k] for p in params]) for k in shared}
+    both = {k: np.concatenate([p[k] for p in params]) for k in params[0]}
     t0 = time.perf_counter()
     trajs, _ = scripted.rollout_params(task, both, keys=np.concatenate([keys, keys]), batch=2 * layouts,
                                        episode_length=episode_length)

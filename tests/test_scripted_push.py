@@ -180,6 +180,17 @@ def test_sweep_caution_lowers_speed_and_raises_margin():
     assert a.shape == (32, 2) and bool(jnp.all(jnp.abs(a) <= 1.0)) and bool(jnp.all(jnp.isfinite(a)))
 
 
+def test_sample_params_at_a_fixed_level_pairs_the_episodes():
+    """Two caution levels, one seed: the same gains, episode by episode; only what the level sets differs."""
+    lo, hi = (scripted.sample_params("CarPush1", 6, seed=2, level=u) for u in (0.1, 0.9))
+    differ = sorted(k for k in lo if not np.array_equal(lo[k], hi[k]))
+    assert differ == ["margin", "speed", "u"]
+    np.testing.assert_allclose(lo["u"], 0.1)
+    np.testing.assert_allclose(hi["margin"], 0.0)  # beyond `reckless`: no hazard margin
+    free = scripted.sample_params("CarPush1", 6, seed=2)
+    np.testing.assert_array_equal(lo["gain"], free["gain"])  # the same draws as the swept pool's
+
+
 @functools.lru_cache(maxsize=None)
 def _closed_loop(T=250, n=4):
     """n CarPush1 episodes of T steps with the pusher: (decoded box in the car's frame, the simulator's)."""

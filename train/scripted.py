@@ -325,8 +325,10 @@ def rollout_params(task, params: Mapping[str, np.ndarray], *, seed: int = 0, epi
     return trajs, spec
 
 
-def sample_params(task, n_episodes: int, seed: int = 0, sweep: Mapping[str, Any] | None = None) -> dict:
-    """Per-episode parameters of a task's sweep: episode e at caution level u_e = (e + U(0, 1)) / n."""
+def sample_params(task, n_episodes: int, seed: int = 0, sweep: Mapping[str, Any] | None = None,
+                  level: float | None = None) -> dict:
+    """Per-episode parameters of a task's sweep: episode e at caution level u_e = (e + U(0, 1)) / n, or at
+    `level` for every episode (the other draws unchanged: the same seed at two levels pairs the episodes)."""
     spec, env = _task(task)
     cfg = SWEEPS[spec.name]
     gen = GENERATORS[cfg["generator"]]
@@ -335,7 +337,7 @@ def sample_params(task, n_episodes: int, seed: int = 0, sweep: Mapping[str, Any]
 
     def one(e):
         k_u, k_p = jax.random.split(jax.random.fold_in(jax.random.fold_in(base, e), 1))
-        u = (e + jax.random.uniform(k_u)) / n_episodes
+        u = (e + jax.random.uniform(k_u)) / n_episodes if level is None else jnp.float32(level)
         return gen.sample(k_p, u, sweep, env.dt, spec.episode_length)
 
     return jax.device_get(jax.vmap(one)(jnp.arange(n_episodes)))
