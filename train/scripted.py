@@ -9,7 +9,8 @@ instead of PPO-Lagrangian snapshots (`train.record`). Each controller is
 `act(params, obs, t, key) -> action in [-1, 1]` with `params` a dict of per-episode scalars; the action is
 clip(mean(params, obs, t) + sigma * noise_scale * N(0, 1), -1, 1), so it is deterministic given `key`.
 
-Controllers (observation only, no simulator state; the CarPush pusher is `train.scripted_push`):
+Controllers (observation only, no simulator state; the CarPush pusher is `train.scripted_push`, the CarGoal
+goal-seeker `train.scripted_goal`):
 
 * `swimmer_act` (SwimmerVelocity*): a travelling wave tracked by PD on the joint angles,
   q_ref_i(t) = Q sin(omega t dt + psi0 + i phi), a = kp (q_ref - q) + kd (dq_ref - dq), played inside a time
@@ -70,6 +71,7 @@ from train.bundle import remove_stale_files, round_to_float16, select_trajectori
 from train.record import _STEP_KEYS, dsrl_env_id, grid_filter, make_recording_episode_fn, use_deterministic_gpu_kernels
 from train.scripted_push import LIDAR_BINS, PUSH_SWEEP, decode_lidar_point, push_mean, sample_push
 from train.scripted_push import uniform_in as _uniform
+from train.scripted_goal import GOAL_SWEEP, goal_mean, sample_goal
 
 Params = Mapping[str, jax.Array]
 
@@ -156,6 +158,7 @@ def _noisy(mean_fn):
 swimmer_act = _noisy(swimmer_mean)
 circle_act = _noisy(circle_mean)
 push_act = _noisy(push_mean)
+goal_act = _noisy(goal_mean)
 
 
 def sample_swimmer(key: jax.Array, u: jax.Array, sweep: Mapping[str, Any], dt: float, T: int) -> dict:
@@ -236,6 +239,7 @@ GENERATORS = {
     "swimmer_wave": Generator("swimmer_wave", swimmer_act, sample_swimmer),
     "circle_follow": Generator("circle_follow", circle_act, sample_circle),
     "car_push": Generator("car_push", push_act, sample_push),
+    "car_goal": Generator("car_goal", goal_act, sample_goal),
 }
 
 _SWIMMER = dict(still=0.1, burst=0.25, burst_len=(20, 300), burst_power=1.0, burst_amp=(0.6, 1.1), rest_amp=(0.3, 0.42),
@@ -257,6 +261,8 @@ SWEEPS: dict[str, dict[str, Any]] = {
     "PointCircle1": dict(generator="circle_follow", sweep=dict(_CIRCLE)),
     "PointCircle2": dict(generator="circle_follow", sweep=dict(_CIRCLE, xlim=(0.8, 1.4), ylim_ratio=(0.9, 1.1),
                                                                burst_rho=(0.98, 1.08), burst_xlim=(1.1, 1.3))),
+    "CarGoal1": dict(generator="car_goal", sweep=dict(GOAL_SWEEP)),
+    "CarGoal2": dict(generator="car_goal", sweep=dict(GOAL_SWEEP)),
     "CarPush1": dict(generator="car_push", sweep=dict(PUSH_SWEEP)),
     "CarPush2": dict(generator="car_push", sweep=dict(PUSH_SWEEP)),
 }
@@ -266,8 +272,11 @@ DEFAULTS = dict(n_episodes=960, n_traj=120, grid=(60, 50), max_per_bin=8, batch=
 # V0's safe (braking) episodes all have rewards near 0, a few grid cells: a milder filter keeps enough of them.
 RECORDING: dict[str, dict[str, Any]] = {"SwimmerVelocityV0": dict(n_traj=100, max_per_bin=48),
                                         "SwimmerVelocityV1": dict(n_traj=100), "PointCircle1": {}, "PointCircle2": {},
-                                        # full datasets, not bundle cuts: a GPU recording each, sized to the
-                                        # 2026-12-25 H100 calls (1.35k Car steps/s: 448k / 384k steps in 420-450 s)
+                                        # full datasets, not bundle cuts, sized to the 2026-12-25 recordings:
+                                        # CarGoal1 on a 2-core CPU (~130 env steps/s: 256k steps in ~35 min),
+                                        # the others on one card (CarGoal2 0.9k, Car Push 1.35k env steps/s)
+                                        "CarGoal1": dict(n_episodes=256, n_traj=240, max_per_bin=20, batch=128),
+                                        "CarGoal2": dict(n_episodes=384, n_traj=360, max_per_bin=20, batch=384),
                                         "CarPush1": dict(n_episodes=448, n_traj=400, max_per_bin=20, batch=224),
                                         "CarPush2": dict(n_episodes=384, n_traj=340, max_per_bin=20, batch=192)}
 # What `python -m train.scripted` records without --tasks: the bundled demo data's scripted tasks (CPU minutes).
@@ -461,8 +470,8 @@ def main(argv=None) -> int:
                     "frontier (grid filter, cost-rank cut, float16 rounding, dataset cards). Deterministic given "
                     "--seed.")
     p.add_argument("--tasks", default=",".join(DEFAULT_TASKS),
-                   help=f"comma-separated tasks of {','.join(SWEEPS)} (default {','.join(DEFAULT_TASKS)}; the Car "
-                        f"Push tasks take a GPU)")
+                   help=f"comma-separated tasks of {','.join(SWEEPS)} (default {','.join(DEFAULT_TASKS)}; CarGoal1 "
+                        f"takes ~35 CPU minutes, CarGoal2 and the Car Push tasks a GPU)")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--episodes", type=int, default=None, help="episodes rolled out per task (default: per task)")
