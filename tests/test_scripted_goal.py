@@ -1,5 +1,5 @@
 """The scripted Car goal-seeker (train.scripted_goal): wheel commands by hand, hazards avoided within the margin
-only, vases at any caution, the sweep, and a closed loop on CarGoal1 against the simulator's goal distance."""
+only, vases at any caution, the sweep, and a closed loop on CarGoal1 that meets goals."""
 
 import functools
 
