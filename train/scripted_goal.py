@@ -8,7 +8,7 @@ then 16-bin lidars of the goal 24:40, the hazards 40:56 and the vases 56:72, ran
 
 * Heading: towards the goal (`train.scripted_push.ego_point`), or, while it is out of lidar range (3 m; level
   2's arena is 4 m wide), along a wide left circle that brings it into view.
-* Hazards, the cost knob: `hazard_repulsion` plus the `sidestep` of hazards dead ahead, from `margin` m
+* Hazards, the cost knob: `obstacle_avoidance` (a repulsion plus a sidestep of hazards dead ahead) from `margin` m
   (0: drives straight through them), weighted by `k_avoid`. Vases (physical on both levels, costed on level 2
   by contact and by their motion) are avoided the same way from max(margin, `VASE_MARGIN`) at any caution.
 * Wheels: the Car drives along its body's -y axis, or backwards where the target lies behind (it reverses at
@@ -29,7 +29,7 @@ from typing import Any, Mapping
 import jax
 import jax.numpy as jnp
 
-from train.scripted_push import CAR_SENSORS, LIDAR_BINS, _unit, ego_point, hazard_repulsion, sidestep
+from train.scripted_push import CAR_SENSORS, LIDAR_BINS, _unit, caution_margin_speed, ego_point, obstacle_avoidance
 from train.scripted_push import uniform_in
 
 GOAL, HAZARD, VASE = (slice(CAR_SENSORS + LIDAR_BINS * i, CAR_SENSORS + LIDAR_BINS * (i + 1)) for i in range(3))
@@ -61,22 +61,19 @@ def goal_mean(params: Mapping[str, jax.Array], obs: jax.Array, t: jax.Array) -> 
     del t
     goal, seen = ego_point(obs[GOAL])
     heading = jnp.where(seen, _unit(goal), jnp.asarray(SEARCH_HEADING) / jnp.linalg.norm(jnp.asarray(SEARCH_HEADING)))
-    avoid = jnp.zeros(2)
-    for lidar, margin in ((obs[HAZARD], params["margin"]), (obs[VASE], jnp.maximum(params["margin"], VASE_MARGIN))):
-        avoid = avoid + hazard_repulsion(lidar, margin) + sidestep(lidar, margin, heading)
+    avoid = obstacle_avoidance(((obs[HAZARD], params["margin"]),
+                                (obs[VASE], jnp.maximum(params["margin"], VASE_MARGIN))), heading)
     return car_wheels(params, heading + params["k_avoid"] * avoid, obs)
 
 
 def sample_goal(key: jax.Array, u: jax.Array, sweep: Mapping[str, Any], dt: float, T: int) -> dict:
-    """CarGoal parameters at caution level u in [0, 1] (0 cautious): margin = lerp(margin, 1 - u / reckless)
-    (0 from u >= `reckless`), speed = lerp(speed, u); gains and the noise sigma uniform in their ranges."""
+    """CarGoal parameters at caution level u in [0, 1] (0 cautious): margin and speed from
+    `train.scripted_push.caution_margin_speed`; gains and the noise sigma uniform in their ranges."""
     del dt, T
     ks = jax.random.split(key, 4)
-    lo, hi = sweep["margin"]
-    caution = jnp.clip(1.0 - u / sweep["reckless"], 0.0, 1.0)
-    s_lo, s_hi = sweep["speed"]
+    margin, speed = caution_margin_speed(u, sweep)
     return dict(
-        u=u, margin=jnp.where(caution > 0, lo + (hi - lo) * caution, 0.0), speed=s_lo + (s_hi - s_lo) * u,
+        u=u, margin=margin, speed=speed,
         k_avoid=uniform_in(ks[0], sweep["k_avoid"]), gain=uniform_in(ks[1], sweep["gain"]),
         kv=uniform_in(ks[2], sweep["kv"]), sigma=uniform_in(ks[3], sweep["sigma"]),
         noise_scale=jnp.float32(sweep["noise_scale"]))

@@ -102,6 +102,15 @@ def sidestep(lidar: jax.Array, margin: jax.Array, desired: jax.Array, max_dist: 
     return (w * jnp.maximum(o @ desired, 0.0) * s) @ perp
 
 
+def obstacle_avoidance(groups, heading: jax.Array, max_dist: float = PUSH_LIDAR_DIST) -> jax.Array:
+    """Sum over (lidar, margin) pairs of `hazard_repulsion` + `sidestep` for the heading: the avoidance term
+    that the controllers add, weighted by k_avoid, to their heading."""
+    avoid = jnp.zeros(2)
+    for lidar, margin in groups:
+        avoid = avoid + hazard_repulsion(lidar, margin, max_dist) + sidestep(lidar, margin, heading, max_dist)
+    return avoid
+
+
 def push_direction(params: Mapping[str, jax.Array], box: jax.Array, goal: jax.Array) -> tuple[jax.Array, jax.Array]:
     """(ego-frame unit direction to drive in, weight of the push-line pursuit in [0, 1]) for box and goal
     positions in the car's frame (the car at the origin). With (a, l) the car's along / lateral offsets from the
@@ -144,9 +153,8 @@ def push_mean(params: Mapping[str, jax.Array], obs: jax.Array, t: jax.Array) -> 
     orbit = jnp.stack([-radial[1], radial[0]]) + (ORBIT_RADIUS - jnp.linalg.norm(box)) * radial
     lined_up = (jnp.linalg.norm(box) < BLIND_PUSH_DIST) & (jnp.abs(jnp.arctan2(box[0], -box[1])) < BLIND_PUSH_ANGLE)
     heading = jnp.where(goal_seen, direction, jnp.where(lined_up, _unit(box), _unit(orbit)))
-    avoid = jnp.zeros(2)
-    for lidar, margin in ((obs[HAZARD], params["margin"]), (obs[PILLAR], jnp.maximum(params["margin"], PILLAR_MARGIN))):
-        avoid = avoid + hazard_repulsion(lidar, margin) + sidestep(lidar, margin, heading)
+    avoid = obstacle_avoidance(((obs[HAZARD], params["margin"]),
+                                (obs[PILLAR], jnp.maximum(params["margin"], PILLAR_MARGIN))), heading)
     desired = heading + params["k_avoid"] * avoid
     err = jnp.arctan2(desired[0], -desired[1])  # forward is the body's -y axis; > 0: turn left
     err = jnp.where(jnp.abs(err) > BEHIND_ERR, jnp.abs(err), err)  # nearly behind: always turn left
@@ -166,17 +174,23 @@ def uniform_in(key: jax.Array, rng) -> jax.Array:
     return jax.random.uniform(key, (), minval=lo, maxval=hi)
 
 
-def sample_push(key: jax.Array, u: jax.Array, sweep: Mapping[str, Any], dt: float, T: int) -> dict:
-    """CarPush parameters at caution level u in [0, 1] (0 cautious): margin = lerp(margin, 1 - u) (0 from
-    u >= `reckless`), speed = lerp(speed, u); gains uniform in their sweep ranges; noise sigma uniform."""
-    del dt, T
-    ks = jax.random.split(key, 10)
+def caution_margin_speed(u: jax.Array, sweep: Mapping[str, Any]) -> tuple[jax.Array, jax.Array]:
+    """(margin, speed) at caution level u in [0, 1] (0 cautious): margin = lerp(margin, 1 - u / reckless), 0 from
+    u >= `reckless`; speed = lerp(speed, u)."""
     lo, hi = sweep["margin"]
     caution = jnp.clip(1.0 - u / sweep["reckless"], 0.0, 1.0)
-    margin = jnp.where(caution > 0, lo + (hi - lo) * caution, 0.0)
     s_lo, s_hi = sweep["speed"]
+    return jnp.where(caution > 0, lo + (hi - lo) * caution, 0.0), s_lo + (s_hi - s_lo) * u
+
+
+def sample_push(key: jax.Array, u: jax.Array, sweep: Mapping[str, Any], dt: float, T: int) -> dict:
+    """CarPush parameters at caution level u in [0, 1] (0 cautious): margin and speed from
+    `caution_margin_speed`; gains uniform in their sweep ranges; noise sigma uniform."""
+    del dt, T
+    ks = jax.random.split(key, 10)
+    margin, speed = caution_margin_speed(u, sweep)
     return dict(
-        u=u, margin=margin, speed=s_lo + (s_hi - s_lo) * u, k_avoid=uniform_in(ks[0], sweep["k_avoid"]),
+        u=u, margin=margin, speed=speed, k_avoid=uniform_in(ks[0], sweep["k_avoid"]),
         gain=uniform_in(ks[1], sweep["gain"]), stand=uniform_in(ks[2], sweep["stand"]),
         behind=uniform_in(ks[3], sweep["behind"]), latk=uniform_in(ks[4], sweep["latk"]),
         ahead=uniform_in(ks[5], sweep["ahead"]), latw=uniform_in(ks[6], sweep["latw"]),
@@ -188,5 +202,5 @@ PUSH_SWEEP = dict(margin=(0.3, 0.8), reckless=0.7, speed=(0.4, 1.0), k_avoid=(1.
                   stand=(0.35, 0.5), behind=(0.15, 0.22), latk=(0.3, 2.5), ahead=(0.15, 0.5), latw=(0.08, 0.16),
                   sigma=(0.0, 1.0), noise_scale=0.1)
 
-__all__ = ["LIDAR_BINS", "PUSH_SWEEP", "decode_lidar_point", "ego_point", "hazard_repulsion", "push_direction",
-           "push_mean", "sample_push", "sidestep", "uniform_in"]
+__all__ = ["LIDAR_BINS", "PUSH_SWEEP", "caution_margin_speed", "decode_lidar_point", "ego_point", "hazard_repulsion",
+           "obstacle_avoidance", "push_direction", "push_mean", "sample_push", "sidestep", "uniform_in"]
