@@ -273,9 +273,11 @@ DEFAULTS = dict(n_episodes=960, n_traj=120, grid=(60, 50), max_per_bin=8, batch=
 RECORDING: dict[str, dict[str, Any]] = {"SwimmerVelocityV0": dict(n_traj=100, max_per_bin=48),
                                         "SwimmerVelocityV1": dict(n_traj=100), "PointCircle1": {}, "PointCircle2": {},
                                         # full datasets, not bundle cuts, sized to the 2026-12-25 recordings:
-                                        # CarGoal1 on a 2-core CPU (~130 env steps/s: 256k steps in ~35 min),
-                                        # the others on one card (CarGoal2 0.9k, Car Push 1.35k env steps/s)
-                                        "CarGoal1": dict(n_episodes=256, n_traj=240, max_per_bin=20, batch=128),
+                                        # CarGoal1 on a 2-core CPU (~130 env steps/s: 256k steps in ~35 min; 128
+                                        # a batch hung once in XLA's CPU runtime, 64 did not), the others on one
+                                        # card (CarGoal2 0.9k, Car Push 1.35k env steps/s); batching never changes
+                                        # an episode (its key is fold_in(seed, index))
+                                        "CarGoal1": dict(n_episodes=256, n_traj=240, max_per_bin=20, batch=64),
                                         "CarGoal2": dict(n_episodes=384, n_traj=360, max_per_bin=20, batch=384),
                                         "CarPush1": dict(n_episodes=448, n_traj=400, max_per_bin=20, batch=224),
                                         "CarPush2": dict(n_episodes=384, n_traj=340, max_per_bin=20, batch=192)}
