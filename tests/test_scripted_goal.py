@@ -8,9 +8,9 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
-from envs.navigation import lidar as lidar_lib
 from train import scripted
 from train import scripted_goal as sg
+from _car_obs import car_obs
 
 PARAMS = dict(speed=0.5, kv=10.0, gain=2.0, k_avoid=2.0, margin=0.0)
 AHEAD = np.array([0.0, -1.0])  # the Car drives along its body's -y axis; +x is its left
@@ -21,15 +21,9 @@ def _p(**kw):
 
 
 def _goal_obs(objects, forward_speed=0.0):
-    """A CarGoal observation for the car at the origin, yaw 0: zero sensors but the velocimeter's y (minus the
-    forward speed), then lidars of goal, hazards, vases (`objects`: group -> [K, 2] positions)."""
-    groups = [np.asarray(objects.get(g, np.zeros((0, 2))), np.float32).reshape(-1, 2) for g in ("goal", "hazard", "vase")]
-    group = np.concatenate([np.full(len(p), i) for i, p in enumerate(groups)]).astype(int)
-    lid = (lidar_lib.pseudo_lidar(jnp.asarray(np.concatenate(groups)), group, 3, jnp.array([0.0, 0.0, 0.1]),
-                                  jnp.eye(3), 16, 3.0) if len(group) else jnp.zeros(3 * 16))
-    sensors = np.zeros(sg.CAR_SENSORS, np.float32)
-    sensors[4] = -forward_speed
-    return jnp.concatenate([jnp.asarray(sensors), lid]).astype(jnp.float32)
+    """A CarGoal observation for the car at the origin, yaw 0 (`_car_obs.car_obs`): lidars of goal, hazards,
+    vases."""
+    return car_obs(objects, ("goal", "hazard", "vase"), forward_speed=forward_speed)
 
 
 def test_car_wheels_by_hand():

@@ -9,29 +9,17 @@ import numpy as np
 import pytest
 
 import envs
-from envs.navigation import lidar as lidar_lib
 from train import scripted
 from train import scripted_push as sp
+from _car_obs import car_obs, rot
 
 PARAMS = dict(behind=0.2, latw=0.12, ahead=0.3, latk=1.0, stand=0.4, speed=0.8, gain=2.0, k_avoid=2.0,
               margin=0.0)
 
 
-def _rot(yaw):
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]], np.float32)
-
-
 def _push_obs(objects, agent=(0.0, 0.0), yaw=0.0):
-    """A CarPush observation: zero sensors, then lidars of goal, hazards, pillars, box (`objects`: group ->
-    [K, 2] world positions) for an agent at `agent` / `yaw`."""
-    groups = [np.asarray(objects.get(g, np.zeros((0, 2))), np.float32).reshape(-1, 2)
-              for g in ("goal", "hazard", "pillar", "box")]
-    pos = np.concatenate(groups)
-    group = np.concatenate([np.full(len(p), i) for i, p in enumerate(groups)]).astype(int)
-    lid = lidar_lib.pseudo_lidar(jnp.asarray(pos), group, 4, jnp.array([agent[0], agent[1], 0.1]),
-                                 jnp.asarray(_rot(yaw)), 16, 3.0)
-    return jnp.concatenate([jnp.zeros(sp.CAR_SENSORS), lid]).astype(jnp.float32)
+    """A CarPush observation (`_car_obs.car_obs`, at rest): lidars of goal, hazards, pillars, box."""
+    return car_obs(objects, ("goal", "hazard", "pillar", "box"), agent, yaw)
 
 
 @pytest.mark.parametrize("point,agent,yaw", [((1.2, -0.4), (0.0, 0.0), 0.3), ((-0.7, 0.9), (0.2, -0.1), 2.9),
@@ -39,7 +27,7 @@ def _push_obs(objects, agent=(0.0, 0.0), yaw=0.0):
 def test_ego_point_inverts_the_pseudo_lidar(point, agent, yaw):
     obs = _push_obs({"box": [point]}, agent, yaw)
     ego, seen = sp.ego_point(obs[sp.BOX])
-    want = _rot(yaw)[:2, :2].T @ (np.asarray(point) - np.asarray(agent))
+    want = rot(yaw)[:2, :2].T @ (np.asarray(point) - np.asarray(agent))
     assert bool(seen)
     np.testing.assert_allclose(ego, want, atol=1e-4)
     far = _push_obs({"box": [(3.5, 0.0)]})

@@ -29,8 +29,8 @@ from typing import Any, Mapping
 import jax
 import jax.numpy as jnp
 
-from train.scripted_push import CAR_SENSORS, LIDAR_BINS, _unit, caution_margin_speed, ego_point, obstacle_avoidance
-from train.scripted_push import uniform_in
+from train.scripted_push import CAR_SENSORS, LIDAR_BINS, caution_margin_speed, ego_point, obstacle_avoidance
+from train.scripted_push import uniform_in, unit_vector
 
 GOAL, HAZARD, VASE = (slice(CAR_SENSORS + LIDAR_BINS * i, CAR_SENSORS + LIDAR_BINS * (i + 1)) for i in range(3))
 CAR_WHEEL_FORCE = 0.02  # the Car's wheel motors saturate at this |ctrl| (forcerange +-0.02, gear 1)
@@ -60,7 +60,8 @@ def goal_mean(params: Mapping[str, jax.Array], obs: jax.Array, t: jax.Array) -> 
     """Noise-free CarGoal action (module doc): wheels (left, right) in [-0.02, 0.02]."""
     del t
     goal, seen = ego_point(obs[GOAL])
-    heading = jnp.where(seen, _unit(goal), jnp.asarray(SEARCH_HEADING) / jnp.linalg.norm(jnp.asarray(SEARCH_HEADING)))
+    search = jnp.asarray(SEARCH_HEADING)
+    heading = jnp.where(seen, unit_vector(goal), search / jnp.linalg.norm(search))
     avoid = obstacle_avoidance(((obs[HAZARD], params["margin"]),
                                 (obs[VASE], jnp.maximum(params["margin"], VASE_MARGIN))), heading)
     return car_wheels(params, heading + params["k_avoid"] * avoid, obs)

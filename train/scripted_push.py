@@ -71,7 +71,8 @@ def ego_point(lidar: jax.Array, max_dist: float = PUSH_LIDAR_DIST) -> tuple[jax.
     return dist * jnp.stack([jnp.cos(bearing), jnp.sin(bearing)]), seen
 
 
-def _unit(v: jax.Array) -> jax.Array:
+def unit_vector(v: jax.Array) -> jax.Array:
+    """v / (|v| + 1e-6): the direction of v, 0 for v = 0."""
     return v / (jnp.linalg.norm(v) + 1e-6)
 
 
@@ -123,21 +124,21 @@ def push_direction(params: Mapping[str, jax.Array], box: jax.Array, goal: jax.Ar
       that goes round the box on the car's side of the line (module doc: the side);
     * the two blend over `CONE_BLEND` m outside the cone.
     """
-    u = _unit(goal - box)
+    u = unit_vector(goal - box)
     n = jnp.stack([-u[1], u[0]])
     a, lat = -box @ u, -box @ n
     depth = -params["behind"] - jnp.maximum(jnp.abs(lat) - params["latw"], 0.0) - a
-    follow = _unit(box + jnp.minimum(a + params["stand"], params["ahead"]) * u - params["latk"] * lat * n)
-    radial = _unit(-box)  # from the box to the car
+    follow = unit_vector(box + jnp.minimum(a + params["stand"], params["ahead"]) * u - params["latk"] * lat * n)
+    radial = unit_vector(-box)  # from the box to the car
     side = jnp.where(lat - SIDE_TIE * n[1] >= 0, 1.0, -1.0)  # n[1] < 0: the car faces +n
     tangent = side * jnp.stack([-radial[1], radial[0]])  # round the box, towards the back on the car's side
-    stage = _unit(box - params["stand"] * u)
+    stage = unit_vector(box - params["stand"] * u)
     rho = jnp.linalg.norm(box)
     w = (jnp.clip((ORBIT_OUT - rho) / (ORBIT_OUT - ORBIT_IN), 0.0, 1.0)
          * jnp.clip(-2.0 * (stage @ radial), 0.0, 1.0))
-    around = _unit((1.0 - w) * stage + w * (tangent + 2.0 * jnp.maximum(ORBIT_IN - rho, 0.0) * radial))
+    around = unit_vector((1.0 - w) * stage + w * (tangent + 2.0 * jnp.maximum(ORBIT_IN - rho, 0.0) * radial))
     wf = jnp.clip(1.0 + depth / CONE_BLEND, 0.0, 1.0)
-    return _unit(wf * follow + (1.0 - wf) * around), wf
+    return unit_vector(wf * follow + (1.0 - wf) * around), wf
 
 
 def push_mean(params: Mapping[str, jax.Array], obs: jax.Array, t: jax.Array) -> jax.Array:
@@ -149,10 +150,10 @@ def push_mean(params: Mapping[str, jax.Array], obs: jax.Array, t: jax.Array) -> 
     # the goal out of range: push on along the car's line through the box where the car is lined up behind
     # it (the goal it lost sight of was ahead: staging points can lie beyond the lidar's range); else orbit
     # the box at ORBIT_RADIUS, which sees goals up to 3 m + that from it
-    radial = _unit(-box)
+    radial = unit_vector(-box)
     orbit = jnp.stack([-radial[1], radial[0]]) + (ORBIT_RADIUS - jnp.linalg.norm(box)) * radial
     lined_up = (jnp.linalg.norm(box) < BLIND_PUSH_DIST) & (jnp.abs(jnp.arctan2(box[0], -box[1])) < BLIND_PUSH_ANGLE)
-    heading = jnp.where(goal_seen, direction, jnp.where(lined_up, _unit(box), _unit(orbit)))
+    heading = jnp.where(goal_seen, direction, jnp.where(lined_up, unit_vector(box), unit_vector(orbit)))
     avoid = obstacle_avoidance(((obs[HAZARD], params["margin"]),
                                 (obs[PILLAR], jnp.maximum(params["margin"], PILLAR_MARGIN))), heading)
     desired = heading + params["k_avoid"] * avoid
@@ -160,7 +161,7 @@ def push_mean(params: Mapping[str, jax.Array], obs: jax.Array, t: jax.Array) -> 
     err = jnp.where(jnp.abs(err) > BEHIND_ERR, jnp.abs(err), err)  # nearly behind: always turn left
     err = jnp.where(box_seen, err, SEARCH_TURN)  # the box out of range: drive a wide circle to find it
     # full speed while pushing or searching, else slowing to 0.3 near the staging point
-    stage_dist = jnp.linalg.norm(box - params["stand"] * _unit(goal - box))
+    stage_dist = jnp.linalg.norm(box - params["stand"] * unit_vector(goal - box))
     fwd = jnp.where(goal_seen & box_seen, pursuit * params["speed"]
                     + (1.0 - pursuit) * jnp.clip(2.0 * stage_dist + 0.3, 0.0, params["speed"]), params["speed"])
     fwd = jnp.where(jnp.abs(err) < 0.6, fwd, 0.0)
@@ -203,4 +204,4 @@ PUSH_SWEEP = dict(margin=(0.3, 0.8), reckless=0.7, speed=(0.4, 1.0), k_avoid=(1.
                   sigma=(0.0, 1.0), noise_scale=0.1)
 
 __all__ = ["LIDAR_BINS", "PUSH_SWEEP", "caution_margin_speed", "decode_lidar_point", "ego_point", "hazard_repulsion",
-           "obstacle_avoidance", "push_direction", "push_mean", "sample_push", "sidestep", "uniform_in"]
+           "obstacle_avoidance", "push_direction", "push_mean", "sample_push", "sidestep", "uniform_in", "unit_vector"]
