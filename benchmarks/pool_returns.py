@@ -22,24 +22,21 @@ import numpy as np
 def pool_row(pool: pathlib.Path, data_dir: pathlib.Path) -> dict:
     """Per-episode returns of `pool` and the figures of the file recorded from it in `data_dir`."""
     from train.dataset_card import dataset_stats  # noqa: PLC0415
+    from train.scripted import pool_returns  # noqa: PLC0415
 
     task, seed, n = pool.stem.rsplit("-", 2)
-    with np.load(pool) as z:
-        cuts = np.cumsum(z["lengths"])[:-1]
-        reward = np.array([r.sum(dtype=np.float64) for r in np.split(z["rewards"], cuts)])
-        cost = np.array([c.sum(dtype=np.float64) for c in np.split(z["costs"], cuts)])
-        u = z["param_u"] if "param_u" in z else None
-        rollout_s = float(z["rollout_seconds"]) if "rollout_seconds" in z else None
+    reward, cost, params = pool_returns(pool)
+    u = params.get("u")
     manifests = [m for m in (json.loads(p.read_text()) for p in sorted(data_dir.glob("*.json")))
                  if m.get("task") == task and m.get("episodes_rolled_out") == int(n) and m.get("seed") == int(seed)]
     if len(manifests) != 1:
-        raise SystemExit(f"{data_dir}: expected one manifest of {task} (seed {seed}, {n} episodes), "
+        raise ValueError(f"{data_dir}: expected one manifest of {task} (seed {seed}, {n} episodes), "
                          f"found {len(manifests)}")
     m = manifests[0]
     path = data_dir / m["file"]
     stats = dataset_stats(path)
-    row = {"task": task, "seed": int(seed), "episodes": int(n), "rollout_s": rollout_s, "file": m["file"],
-           "sha256": hashlib.sha256(path.read_bytes()).hexdigest(), "after_grid_filter": m["after_grid_filter"],
+    row = {"task": task, "seed": int(seed), "episodes": int(n), "rollout_s": m.get("rollout_seconds"),
+           "file": m["file"], "sha256": hashlib.sha256(path.read_bytes()).hexdigest(), "after_grid_filter": m["after_grid_filter"],
            "trajectories": m["trajectories_kept"], "criteria": stats["criteria"], "pass": stats["pass"],
            "per_episode": {"reward": reward.round(4).tolist(), "cost": cost.round(4).tolist()}}
     if u is not None:

@@ -1,5 +1,6 @@
 """Scripted behaviour policies (train.scripted): observation decoding, determinism, monotone sweeps."""
 
+import hashlib
 import json
 import os
 
@@ -12,6 +13,8 @@ import envs
 from envs.navigation import lidar as lidar_lib
 from train import scripted
 from train.dataset_card import dataset_stats
+
+from _scripts import load_benchmark
 
 TASKS = ("SwimmerVelocityV0", "SwimmerVelocityV1", "PointCircle1", "PointCircle2")
 
@@ -111,10 +114,9 @@ def test_cli_records_a_dataset_and_its_card_without_the_plot(tmp_path, monkeypat
     manifest = json.loads(next(out.glob("*.json")).read_text())
     assert manifest["generator"]["name"] == "circle_follow" and manifest["episodes_rolled_out"] == 10
     # The written file's bar, predicted from the pool's episode returns alone (benchmarks/bar_from_returns.py)
-    with np.load(pools / "PointCircle1-0-10.npz") as z:
-        cuts = np.cumsum(z["lengths"])[:-1]
-        rets = np.array([r.sum(dtype=np.float64) for r in np.split(z["rewards"], cuts)])
-        crets = np.array([c.sum(dtype=np.float64) for c in np.split(z["costs"], cuts)])
+    pool = pools / "PointCircle1-0-10.npz"
+    rets, crets, params = scripted.pool_returns(pool)
+    assert rets.shape == crets.shape == params["u"].shape == (10,)
     pred = scripted.stats_from_pool_returns("PointCircle1", crets, rets, n_traj=6)
     assert pred["written"] == manifest["kept"]["episode"] and pred["trajectories"] == 6
     got = dataset_stats(next(out.glob("*.hdf5")))
@@ -123,3 +125,9 @@ def test_cli_records_a_dataset_and_its_card_without_the_plot(tmp_path, monkeypat
         assert (best is None) == (pred["best_safe_reward"][b] is None)
         if best is not None:
             np.testing.assert_allclose(pred["best_safe_reward"][b], best, rtol=2e-3)  # float16-rounded rewards
+    # The results row of a card call (benchmarks/pool_returns.py): the same returns, the file's bar and hash
+    row = load_benchmark("pool_returns").pool_row(pool, out)
+    np.testing.assert_allclose(row["per_episode"]["reward"], rets, atol=1e-4)
+    np.testing.assert_allclose(row["per_episode"]["u"], params["u"], atol=1e-5)
+    assert row["criteria"] == got["criteria"] and row["trajectories"] == 6 and row["episodes"] == 10
+    assert row["sha256"] == hashlib.sha256(next(out.glob("*.hdf5")).read_bytes()).hexdigest()

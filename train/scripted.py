@@ -367,6 +367,17 @@ def select_episodes(task: str, crets: np.ndarray, rets: np.ndarray, *, grid, max
     return kept, final
 
 
+def pool_returns(pool_cache: str | pathlib.Path) -> tuple[np.ndarray, np.ndarray, dict]:
+    """(reward returns [N], cost returns [N], per-episode parameters) of a pool kept by `record_scripted`'s
+    `pool_cache` (`<task>-<seed>-<episodes>.npz`)."""
+    with np.load(pool_cache) as z:
+        cuts = np.cumsum(z["lengths"])[:-1]
+        rets = np.array([r.sum(dtype=np.float64) for r in np.split(z["rewards"], cuts)])
+        crets = np.array([c.sum(dtype=np.float64) for c in np.split(z["costs"], cuts)])
+        params = {k[len("param_"):]: z[k] for k in z.files if k.startswith("param_")}
+    return rets, crets, params
+
+
 def stats_from_pool_returns(task: str, crets: np.ndarray, rets: np.ndarray, seed: int = 0, **given) -> dict:
     """The quality-bar stats (`train.dataset_card.stats_from_returns`) of the file `record_scripted` would
     write from a pool with these per-episode cost / reward returns (settings: `recording_settings(task,
