@@ -6,7 +6,9 @@
 Measures (on one task of 76-d observations and 2-d actions, as PointButton; synthetic data):
   dt_update      one jitted update of Eq. 12 on a fixed batch (what OSRL's train_one_step does), updates/s
   policy_scan    the CoPDT policy stage (Eq. 12 + Eq. 29) with in-graph batch sampling, `--scan` updates per
-                 host call (how the library trains), updates/s
+                 host call (how the library trains), updates/s; data-parallel over the first N devices for each
+                 N of `--devices` (`copdt_jax.sharding`: the batch of --batch split over them, parameters
+                 replicated; default all visible devices), one row each: the 1-vs-N scaling at a fixed batch
   act            the deployment step (Algorithm 2: X q_phi samples + quantile + DT) for 1 episode, as a jitted
                  host call per step (OSRL-style) and inside a lax.scan; and vmapped over --episodes episodes
 Compare with `benchmarks/osrl_cdt.py` at the same sizes on the same machine.
@@ -42,7 +44,7 @@ def main(argv=None) -> None:
     from copdt_jax.policy import EpisodeInput, make_policy
     from copdt_jax.synthetic import synthetic_task
     from copdt_jax.training import make_policy_stage
-    from copdt_jax import losses
+    from copdt_jax import losses, sharding
     import functools
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -59,6 +61,8 @@ def main(argv=None) -> None:
     p.add_argument("--episodes", type=int, default=4096)
     p.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32",
                    help="compute dtype of the transformer blocks (DTConfig.compute_dtype)")
+    p.add_argument("--devices", type=int, nargs="+", default=None,
+                   help="device counts for policy_scan, e.g. 1 2 4 8 (default: all visible devices)")
     p.add_argument("--skip", nargs="*", default=[], help="parts to skip: dt_update policy_scan act act_batch")
     a = p.parse_args(argv)
     if a.preset == "paper":
@@ -98,17 +102,20 @@ def main(argv=None) -> None:
                               updates_per_s=1 / dt)), flush=True)
 
     if "policy_scan" not in a.skip:
-        stage = make_policy_stage(nets, cfg, bank)
-        holder = {"s": stage.init(params)}
-        run = stage.run
+        for n_dev in a.devices or [jax.device_count()]:
+            mesh = sharding.make_mesh(n_dev)
+            stage = sharding.shard_stage(make_policy_stage(nets, cfg, bank), mesh, a.batch)
+            holder = {"s": sharding.replicate(stage.init(params), mesh)}
+            args = sharding.replicate((frozen, bank, key), mesh)
 
-        def many():
-            holder["s"], m = run(holder["s"], frozen, bank, key)
-            return m["loss"]
-        t0 = time.perf_counter(); jax.block_until_ready(many()); compile_s = time.perf_counter() - t0
-        dt = _time(many, max(1, a.updates // 10))
-        print(json.dumps(dict(bench="policy_scan", **common, compile_s=compile_s, updates_per_call=a.scan,
-                              ms_per_update=dt / a.scan * 1e3, updates_per_s=a.scan / dt)), flush=True)
+            def many():
+                holder["s"], m = stage.run(holder["s"], *args)
+                return m["loss"]
+            t0 = time.perf_counter(); jax.block_until_ready(many()); compile_s = time.perf_counter() - t0
+            dt = _time(many, max(1, a.updates // 10))
+            print(json.dumps(dict(bench="policy_scan", **common, devices=n_dev, compile_s=compile_s,
+                                  updates_per_call=a.scan, ms_per_update=dt / a.scan * 1e3,
+                                  updates_per_s=a.scan / dt)), flush=True)
 
     init, act = make_policy(nets, cfg, bank.obs_mask, bank.act_mask)
     prompt = jax.tree.map(lambda x: x[:200], jax.tree.map(lambda x: x[0, 0], sample_task_batch(

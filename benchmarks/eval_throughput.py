@@ -6,6 +6,8 @@ Builds an (untrained) CoPDT model of the chosen preset on the task's sizes (spee
 weights), then times the jitted batched rollout of `eval.rollout` (X = --rtg-samples q_phi samples and
 their beta_t-quantile per step per episode, K-step DT) and reports policy-and-environment steps/s and the
 per-step time of one batched step. The paper's figure: 0.017 s per step for one episode (RTX 4090).
+`--devices 1 2 4 8` repeats each measurement with the episodes split over the first N devices
+(`eval.rollout`'s mesh; default all visible devices): the 1-vs-N scaling of evaluation.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ import numpy as np
 
 def main(argv=None) -> None:
     import envs
-    from copdt_jax import config as C
+    from copdt_jax import config as C, sharding
     from copdt_jax.dataset import build_bank
     from copdt_jax.networks import init_params, make_copdt_networks
     from copdt_jax.synthetic import synthetic_task
@@ -35,6 +37,8 @@ def main(argv=None) -> None:
     p.add_argument("--episodes", type=int, nargs="+", default=[4096])
     p.add_argument("--steps", type=int, default=100, help="episode length cap for the timing")
     p.add_argument("--rtg-samples", type=int, default=1000)
+    p.add_argument("--devices", type=int, nargs="+", default=None,
+                   help="device counts to split the episodes over, e.g. 1 2 4 8 (default: all visible devices)")
     a = p.parse_args(argv)
     spec = envs.spec(a.task)
     cfg = C.PRESETS[a.preset]()
@@ -47,18 +51,21 @@ def main(argv=None) -> None:
     import tempfile
     d = tempfile.mkdtemp()
     model = load_model(save_model(f"{d}/model", cfg, nets, params, bank, info))
-    for n in a.episodes:
-        opts = EvalOptions(budgets=(20.0,), episodes=n, seeds=(0,), max_parallel=n, episode_length=a.steps)
-        t0 = time.perf_counter()
-        evaluate(model, opts, report_fn=lambda s: None)  # compile + first run
-        first = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        evaluate(model, opts, report_fn=lambda s: None)
-        dt = time.perf_counter() - t0
-        print(json.dumps(dict(bench="eval_throughput", device=jax.devices()[0].device_kind, task=spec.name,
-                              preset=a.preset, context=cfg.dt.context_len, embed=cfg.dt.embed_dim,
-                              rtg_samples=a.rtg_samples, episodes=n, steps=a.steps, first_call_s=first,
-                              run_s=dt, steps_per_s=n * a.steps / dt, s_per_batched_step=dt / a.steps)), flush=True)
+    for n_dev in a.devices or [jax.device_count()]:
+        mesh = sharding.make_mesh(n_dev)
+        for n in a.episodes:
+            opts = EvalOptions(budgets=(20.0,), episodes=n, seeds=(0,), max_parallel=n, episode_length=a.steps)
+            t0 = time.perf_counter()
+            evaluate(model, opts, report_fn=lambda s: None, mesh=mesh)  # compile + first run
+            first = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            evaluate(model, opts, report_fn=lambda s: None, mesh=mesh)
+            dt = time.perf_counter() - t0
+            print(json.dumps(dict(bench="eval_throughput", device=jax.devices()[0].device_kind, devices=n_dev,
+                                  task=spec.name, preset=a.preset, context=cfg.dt.context_len,
+                                  embed=cfg.dt.embed_dim, rtg_samples=a.rtg_samples, episodes=n, steps=a.steps,
+                                  first_call_s=first, run_s=dt, steps_per_s=n * a.steps / dt,
+                                  s_per_batched_step=dt / a.steps)), flush=True)
 
 
 if __name__ == "__main__":
