@@ -3,8 +3,8 @@
 `python -m train.scripted ... --pool-cache P --out D` keeps the rolled-out pool as `P/<task>-<seed>-<N>.npz`
 and writes `D/<stem>.hdf5` with its manifest `D/<stem>.json`. Files of full size (40-160 MB) do not come back
 from the card; this row does: the per-episode caution level u, reward and cost returns (what
-`benchmarks/bar_from_returns.py` re-derives the quality bar from), the file's SHA-256 and the bar that
-`copdt stats` prints for it.
+`benchmarks/bar_from_returns.py` re-derives the quality bar from, with the recording's `settings`), the
+file's SHA-256 and the bar that `copdt stats` prints for it.
 
     python benchmarks/pool_returns.py POOL.npz DATA_DIR [key=value ...]   # extra keys: card, date, command...
 """
@@ -37,7 +37,9 @@ def pool_row(pool: pathlib.Path, data_dir: pathlib.Path) -> dict:
     stats = dataset_stats(path)
     row = {"task": task, "seed": int(seed), "episodes": int(n), "rollout_s": m.get("rollout_seconds"),
            "file": m["file"], "sha256": hashlib.sha256(path.read_bytes()).hexdigest(), "after_grid_filter": m["after_grid_filter"],
-           "trajectories": m["trajectories_kept"], "criteria": stats["criteria"], "pass": stats["pass"],
+           "trajectories": m["trajectories_kept"],
+           "settings": {"n_traj": m["trajectories_kept"], "max_per_bin": m["max_per_bin"], "grid": m["grid"]},
+           "criteria": stats["criteria"], "pass": stats["pass"],
            "per_episode": {"reward": reward.round(4).tolist(), "cost": cost.round(4).tolist()}}
     if u is not None:
         row["per_episode"]["u"] = np.asarray(u).round(5).tolist()

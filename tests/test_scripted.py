@@ -103,7 +103,7 @@ def test_circle_radius_sweep_raises_reward_and_cost():
     assert trajs[0]["timeouts"][-1] and not trajs[0]["terminals"].any()
 
 
-def test_cli_records_a_dataset_and_its_card_without_the_plot(tmp_path, monkeypatch):
+def test_cli_records_a_dataset_and_its_card_without_the_plot(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))  # main() adds its GPU flag; restored after
     out, pools = tmp_path / "out", tmp_path / "pools"
     argv = ["--tasks", "PointCircle1", "--out", str(out), "--episodes", "10", "--n-traj", "6", "--batch", "10",
@@ -131,3 +131,9 @@ def test_cli_records_a_dataset_and_its_card_without_the_plot(tmp_path, monkeypat
     np.testing.assert_allclose(row["per_episode"]["u"], params["u"], atol=1e-5)
     assert row["criteria"] == got["criteria"] and row["trajectories"] == 6 and row["episodes"] == 10
     assert row["sha256"] == hashlib.sha256(next(out.glob("*.hdf5")).read_bytes()).hexdigest()
+    (tmp_path / "row.jsonl").write_text(json.dumps(row) + "\n")  # and bar_from_returns.py reads it back
+    capsys.readouterr()  # drop the recording's own output
+    load_benchmark("bar_from_returns").main([str(tmp_path / "row.jsonl")])
+    again = json.loads(capsys.readouterr().out)
+    assert again["criteria"]["safe_trajectories"] == got["criteria"]["safe_trajectories"]
+    assert again["trajectories"] == 6 and again["pass"] == got["pass"]
