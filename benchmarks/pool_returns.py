@@ -36,8 +36,8 @@ def pool_row(pool: pathlib.Path, data_dir: pathlib.Path) -> dict:
     path = data_dir / m["file"]
     stats = dataset_stats(path)
     row = {"task": task, "seed": int(seed), "episodes": int(n), "rollout_s": m.get("rollout_seconds"),
-           "file": m["file"], "sha256": hashlib.sha256(path.read_bytes()).hexdigest(), "after_grid_filter": m["after_grid_filter"],
-           "trajectories": m["trajectories_kept"],
+           "file": m["file"], "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
+           "after_grid_filter": m["after_grid_filter"], "trajectories": m["trajectories_kept"],
            "settings": {"n_traj": m["trajectories_kept"], "max_per_bin": m["max_per_bin"], "grid": m["grid"]},
            "criteria": stats["criteria"], "pass": stats["pass"],
            "per_episode": {"reward": reward.round(4).tolist(), "cost": cost.round(4).tolist()}}
