@@ -75,10 +75,26 @@ def test_sweep_trades_margin_for_speed():
     params = scripted.sample_params("CarGoal1", 32, seed=0)
     u, margin, speed = (np.asarray(params[k]) for k in ("u", "margin", "speed"))
     assert np.all(np.diff(u) > 0) and np.all(np.diff(speed) > 0)
-    np.testing.assert_allclose(speed[[0, -1]], sg.GOAL_SWEEP["speed"], atol=0.02)
+    lo, hi = sg.GOAL_SWEEP["speed"]
+    power = scripted.SWEEPS["CarGoal1"]["sweep"].get("speed_power", 1)
+    np.testing.assert_allclose(speed, lo + (hi - lo) * u ** power, rtol=1e-5)  # CarGoal1's sweep, by hand
     reckless = u >= sg.GOAL_SWEEP["reckless"]
     assert reckless.any() and np.all(margin[reckless] == 0)
     assert np.all(np.diff(margin[~reckless]) < 0) and np.all(margin[~reckless] > sg.GOAL_SWEEP["margin"][0] - 1e-6)
+
+
+def test_speed_power_by_hand():
+    """speed = lo + (hi - lo) u ** speed_power; linear without the key (CarPush2's recorded sweep)."""
+    from train.scripted_push import caution_margin_speed
+    lo, hi = sg.GOAL_SWEEP["speed"]
+    linear = dict(sg.GOAL_SWEEP)
+    linear.pop("speed_power", None)
+    for u, want_lin, want_cubic in ((0.5, lo + (hi - lo) * 0.5, lo + (hi - lo) * 0.125), (0.9, lo + (hi - lo) * 0.9,
+                                                                                         lo + (hi - lo) * 0.729)):
+        m_lin, s_lin = caution_margin_speed(jnp.float32(u), linear)
+        m_cub, s_cub = caution_margin_speed(jnp.float32(u), dict(linear, speed_power=3.0))
+        np.testing.assert_allclose([float(s_lin), float(s_cub)], [want_lin, want_cubic], rtol=1e-6)
+        assert float(m_lin) == float(m_cub)  # the power leaves the margin alone
 
 
 @functools.lru_cache(maxsize=None)

@@ -177,11 +177,14 @@ def uniform_in(key: jax.Array, rng) -> jax.Array:
 
 def caution_margin_speed(u: jax.Array, sweep: Mapping[str, Any]) -> tuple[jax.Array, jax.Array]:
     """(margin, speed) at caution level u in [0, 1] (0 cautious): margin = lerp(margin, 1 - u / reckless), 0 from
-    u >= `reckless`; speed = lerp(speed, u)."""
+    u >= `reckless`; speed = lerp(speed, u ** speed_power), `speed_power` 1 (linear) where the sweep has none:
+    above 1 only the most reckless levels drive near the top speed."""
     lo, hi = sweep["margin"]
     caution = jnp.clip(1.0 - u / sweep["reckless"], 0.0, 1.0)
     s_lo, s_hi = sweep["speed"]
-    return jnp.where(caution > 0, lo + (hi - lo) * caution, 0.0), s_lo + (s_hi - s_lo) * u
+    power = sweep.get("speed_power", 1)
+    level = u if power == 1 else u ** power
+    return jnp.where(caution > 0, lo + (hi - lo) * caution, 0.0), s_lo + (s_hi - s_lo) * level
 
 
 def sample_push(key: jax.Array, u: jax.Array, sweep: Mapping[str, Any], dt: float, T: int) -> dict:
