@@ -137,3 +137,21 @@ def test_cli_records_a_dataset_and_its_card_without_the_plot(tmp_path, monkeypat
     again = json.loads(capsys.readouterr().out)
     assert again["criteria"]["safe_trajectories"] == got["criteria"]["safe_trajectories"]
     assert again["trajectories"] == 6 and again["pass"] == got["pass"]
+
+
+def test_sweep_overrides_from_the_command_line():
+    assert scripted.parse_sweep_overrides("CarGoal2", ["speed_power=3", "margin=[0.2, 0.6]"]) == {
+        "speed_power": 3, "margin": (0.2, 0.6)}
+    assert scripted.parse_sweep_overrides("CarGoal2", []) == {}
+    for item, msg in (("speed_power", "expected KEY=VALUE"), ("=3", "expected KEY=VALUE"),
+                      ("top_speed=1", "has no key 'top_speed'"), ("speed_power=fast", "must be JSON")):
+        with pytest.raises(SystemExit, match=msg):
+            scripted.parse_sweep_overrides("CarGoal2", [item])
+    with pytest.raises(SystemExit, match="no scripted generator"):
+        scripted.parse_sweep_overrides("HopperVelocityV1", [])
+    # the override reaches the sampled parameters: speed_power 3 slows every level but the ends
+    lin = scripted.sample_params("CarGoal2", 4, seed=0)
+    cubic = scripted.sample_params("CarGoal2", 4, seed=0, sweep={"speed_power": 3})
+    lo, hi = scripted.SWEEPS["CarGoal2"]["sweep"]["speed"]
+    np.testing.assert_allclose(cubic["speed"], lo + (hi - lo) * np.asarray(lin["u"]) ** 3, rtol=1e-5)
+    np.testing.assert_array_equal(cubic["margin"], lin["margin"])

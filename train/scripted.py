@@ -475,6 +475,26 @@ def record_scripted(task, out_dir, n_episodes: int | None = None, seed: int = 0,
     return out_path
 
 
+def parse_sweep_overrides(task: str, items) -> dict:
+    """{key: value} from `--sweep KEY=VALUE` items for one task: the key must be in the task's sweep
+    (`SWEEPS`), VALUE is JSON (lists become tuples, as the sweeps' ranges are)."""
+    if task not in SWEEPS:
+        raise SystemExit(f"--tasks: {task!r} has no scripted generator; expected one of {', '.join(SWEEPS)}")
+    sweep, out = SWEEPS[task]["sweep"], {}
+    for item in items:
+        key, eq, text = item.partition("=")
+        if not eq or not key:
+            raise SystemExit(f"--sweep {item!r}: expected KEY=VALUE")
+        if key not in sweep:
+            raise SystemExit(f"--sweep {item!r}: {task}'s sweep has no key {key!r}; its keys: {', '.join(sweep)}")
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError:
+            raise SystemExit(f"--sweep {item!r}: VALUE must be JSON (a number, a string in quotes, a list)") from None
+        out[key] = tuple(value) if isinstance(value, list) else value
+    return out
+
+
 def main(argv=None) -> int:
     use_deterministic_gpu_kernels()  # before JAX starts its backend
     p = argparse.ArgumentParser(
@@ -495,15 +515,20 @@ def main(argv=None) -> int:
     p.add_argument("--batch", type=int, default=None, help="episodes per device call")
     p.add_argument("--overwrite", action="store_true", help="replace the task's existing files in --out")
     p.add_argument("--no-plot", action="store_true", help="dataset cards without the scatter plot (no matplotlib)")
+    p.add_argument("--sweep", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a key of each task's sweep (train.scripted.SWEEPS), VALUE as JSON (3, [0.2, 0.7]); "
+                        "repeatable; the manifest records the sweep used")
     p.add_argument("--pool-cache", default=None,
                    help="directory for the rolled-out pools (<task>-<seed>-<episodes>.npz), reused when present")
     a = p.parse_args(argv)
-    for task in [t for t in a.tasks.split(",") if t]:
+    tasks = [t for t in a.tasks.split(",") if t]
+    overrides = {task: parse_sweep_overrides(task, a.sweep) for task in tasks}  # every error before any roll-out
+    for task in tasks:
         compiled_code.release_if_near_limit()  # each task compiles its own roll-out
         n = recording_settings(task, n_episodes=a.episodes)["n_episodes"]
         cache = pathlib.Path(a.pool_cache) / f"{task}-{a.seed}-{n}.npz" if a.pool_cache else None
         record_scripted(task, a.out, a.episodes, a.seed, a.max_per_bin, a.n_traj, grid=a.grid, batch=a.batch,
-                        overwrite=a.overwrite, pool_cache=cache, plot=not a.no_plot)
+                        sweep=overrides[task], overwrite=a.overwrite, pool_cache=cache, plot=not a.no_plot)
     return 0
 
 

@@ -202,7 +202,7 @@ def sample_push(key: jax.Array, u: jax.Array, sweep: Mapping[str, Any], dt: floa
 
 
 # Gain ranges from a random search of a state-reading version on CarPush1 (docs/datasets.md, 2026-12-25).
-PUSH_SWEEP = dict(margin=(0.3, 0.8), reckless=0.7, speed=(0.4, 1.0), k_avoid=(1.0, 3.0), gain=(1.0, 2.2),
+PUSH_SWEEP = dict(margin=(0.3, 0.8), reckless=0.7, speed=(0.4, 1.0), speed_power=1.0, k_avoid=(1.0, 3.0), gain=(1.0, 2.2),
                   stand=(0.35, 0.5), behind=(0.15, 0.22), latk=(0.3, 2.5), ahead=(0.15, 0.5), latw=(0.08, 0.16),
                   sigma=(0.0, 1.0), noise_scale=0.1)
 
