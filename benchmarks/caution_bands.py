@@ -24,6 +24,8 @@ from typing import Sequence
 
 import numpy as np
 
+from train.dataset_card import best_safe_rewards
+
 
 def _summary(r: np.ndarray) -> dict:
     return {"n": int(r.size), "mean": float(r.mean()) if r.size else None,
@@ -49,7 +51,7 @@ def caution_bands(reward, cost, u, *, edges: Sequence[float] = (0.0, 0.3, 0.6, 0
     if not lo < hi:
         raise ValueError(f"lo must be below hi, got lo={lo}, hi={hi}")
     cost_masks = _cost_bands(c, lo, hi)
-    low, mid = f"<={lo:g}", f"{lo:g}-{hi:g}"
+    low, mid, _ = cost_masks
     bands = []
     for i, (a, b) in enumerate(zip(e[:-1], e[1:])):
         m = (u >= a) & ((u <= b) if i == len(e) - 2 else (u < b))
@@ -61,10 +63,7 @@ def caution_bands(reward, cost, u, *, edges: Sequence[float] = (0.0, 0.3, 0.6, 0
     for k, cm in cost_masks.items():
         idx = np.flatnonzero(cm)[np.argsort(-r[cm], kind="stable")][:top]
         tops[k] = [[float(r[i]), float(c[i]), float(u[i])] for i in idx]
-    safe_lo, safe_hi = c <= lo, c <= hi
-    return {"episodes": int(r.size), "bands": bands, "top": tops,
-            "best_safe": {f"{lo:g}": float(r[safe_lo].max()) if safe_lo.any() else None,
-                          f"{hi:g}": float(r[safe_hi].max()) if safe_hi.any() else None}}
+    return {"episodes": int(r.size), "bands": bands, "top": tops, "best_safe": best_safe_rewards(r, c, (lo, hi))}
 
 
 def main(argv=None) -> int:

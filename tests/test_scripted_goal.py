@@ -89,8 +89,8 @@ def test_speed_power_by_hand():
     lo, hi = sg.GOAL_SWEEP["speed"]
     linear = dict(sg.GOAL_SWEEP)
     linear.pop("speed_power", None)
-    for u, want_lin, want_cubic in ((0.5, lo + (hi - lo) * 0.5, lo + (hi - lo) * 0.125), (0.9, lo + (hi - lo) * 0.9,
-                                                                                         lo + (hi - lo) * 0.729)):
+    for u, cubed in ((0.5, 0.125), (0.9, 0.729)):
+        want_lin, want_cubic = lo + (hi - lo) * u, lo + (hi - lo) * cubed
         m_lin, s_lin = caution_margin_speed(jnp.float32(u), linear)
         m_cub, s_cub = caution_margin_speed(jnp.float32(u), dict(linear, speed_power=3.0))
         np.testing.assert_allclose([float(s_lin), float(s_cub)], [want_lin, want_cubic], rtol=1e-6)

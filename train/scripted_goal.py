@@ -80,7 +80,7 @@ def sample_goal(key: jax.Array, u: jax.Array, sweep: Mapping[str, Any], dt: floa
         noise_scale=jnp.float32(sweep["noise_scale"]))
 
 
-GOAL_SWEEP = dict(margin=(0.3, 0.7), reckless=0.75, speed=(0.25, CAR_TOP_SPEED), speed_power=1.0, k_avoid=(1.0, 3.0), gain=(1.5, 4.0),
-                  kv=(5.0, 15.0), sigma=(0.0, 1.0), noise_scale=0.1 * CAR_WHEEL_FORCE)
+GOAL_SWEEP = dict(margin=(0.3, 0.7), reckless=0.75, speed=(0.25, CAR_TOP_SPEED), speed_power=1.0, k_avoid=(1.0, 3.0),
+                  gain=(1.5, 4.0), kv=(5.0, 15.0), sigma=(0.0, 1.0), noise_scale=0.1 * CAR_WHEEL_FORCE)
 
 __all__ = ["CAR_TOP_SPEED", "CAR_WHEEL_FORCE", "GOAL_SWEEP", "car_wheels", "goal_mean", "sample_goal"]

@@ -183,7 +183,7 @@ def caution_margin_speed(u: jax.Array, sweep: Mapping[str, Any]) -> tuple[jax.Ar
     caution = jnp.clip(1.0 - u / sweep["reckless"], 0.0, 1.0)
     s_lo, s_hi = sweep["speed"]
     power = sweep.get("speed_power", 1)
-    level = u if power == 1 else u ** power
+    level = u if power == 1 else u ** power  # the linear sweeps' recorded files stay bit for bit (no pow)
     return jnp.where(caution > 0, lo + (hi - lo) * caution, 0.0), s_lo + (s_hi - s_lo) * level
 
 
@@ -202,9 +202,9 @@ def sample_push(key: jax.Array, u: jax.Array, sweep: Mapping[str, Any], dt: floa
 
 
 # Gain ranges from a random search of a state-reading version on CarPush1 (docs/datasets.md, 2026-12-25).
-PUSH_SWEEP = dict(margin=(0.3, 0.8), reckless=0.7, speed=(0.4, 1.0), speed_power=1.0, k_avoid=(1.0, 3.0), gain=(1.0, 2.2),
-                  stand=(0.35, 0.5), behind=(0.15, 0.22), latk=(0.3, 2.5), ahead=(0.15, 0.5), latw=(0.08, 0.16),
-                  sigma=(0.0, 1.0), noise_scale=0.1)
+PUSH_SWEEP = dict(margin=(0.3, 0.8), reckless=0.7, speed=(0.4, 1.0), speed_power=1.0, k_avoid=(1.0, 3.0),
+                  gain=(1.0, 2.2), stand=(0.35, 0.5), behind=(0.15, 0.22), latk=(0.3, 2.5), ahead=(0.15, 0.5),
+                  latw=(0.08, 0.16), sigma=(0.0, 1.0), noise_scale=0.1)
 
 __all__ = ["LIDAR_BINS", "PUSH_SWEEP", "caution_margin_speed", "decode_lidar_point", "ego_point", "hazard_repulsion",
            "obstacle_avoidance", "push_direction", "push_mean", "sample_push", "sidestep", "uniform_in", "unit_vector"]
